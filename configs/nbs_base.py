@@ -1,0 +1,17 @@
+"""NBS with a ViT-B encoder, for CPU work and ablations.
+
+Decoder channels follow Depth-Anything-V2's choice for this width.
+"""
+
+from nbs_jax.config import base_config
+
+
+def get_config():
+    c = base_config()
+    c.name = "nbs_base"
+    c.resolution = (546, 966)
+    c.model.size = "B"
+    c.model.pos_grid = 148
+    c.model.decoder.features = 128
+    c.model.decoder.out_channels = (96, 192, 384, 768)
+    return c

@@ -1,0 +1,5 @@
+import sys
+
+from nbs_jax.cli import main
+
+sys.exit(main())

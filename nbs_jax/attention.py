@@ -1,0 +1,109 @@
+"""Scaled dot-product attention, three interchangeable implementations.
+
+All take q, k, v shaped (batch, length, heads, head_dim) and return the same
+shape. They agree numerically (tests/test_attention.py):
+
+- "xla": the textbook einsum + softmax. Materialises (B, H, Nq, Nk) scores.
+- "blocked": online softmax over key blocks inside a map over query blocks,
+  in pure JAX. Peak memory is O(Nq_block * Nk_block) per head instead of
+  O(Nq * Nk); the key step is rematerialised so that its backward pass does
+  not store every block's scores. This is the CPU/TPU path at high
+  resolution (~26k joint tokens at 1932x1330).
+- "cudnn": `jax.nn.dot_product_attention(implementation="cudnn")`, the
+  FlashAttention kernel on NVIDIA GPUs (fp16/bf16 only).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from nbs_jax.errors import ConfigError
+
+AttentionFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+IMPLEMENTATIONS = ("xla", "blocked", "cudnn")
+
+
+def xla_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+    scale = q.shape[-1] ** -0.5
+    logits = jnp.einsum("bqhd,bkhd->bhqk", q * jnp.asarray(scale, q.dtype), k)
+    # Softmax in fp32: bf16/fp16 exponentials lose too much at long sequences.
+    probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
+    return jnp.einsum("bhqk,bkhd->bqhd", probs, v)
+
+
+def _pad_to_multiple(x: jax.Array, axis: int, multiple: int) -> jax.Array:
+    pad = -x.shape[axis] % multiple
+    if pad == 0:
+        return x
+    widths = [(0, 0)] * x.ndim
+    widths[axis] = (0, pad)
+    return jnp.pad(x, widths)
+
+
+def blocked_attention(
+    q: jax.Array, k: jax.Array, v: jax.Array, *, block_size: int = 512
+) -> jax.Array:
+    """Memory-efficient attention (Rabe & Staats 2021 / FlashAttention's online softmax)."""
+    b, nq, h, d = q.shape
+    nk = k.shape[1]
+    qb = min(block_size, nq)
+    kb = min(block_size, nk)
+    scale = d**-0.5
+
+    q = _pad_to_multiple(q * jnp.asarray(scale, q.dtype), 1, qb)
+    k = _pad_to_multiple(k, 1, kb)
+    v = _pad_to_multiple(v, 1, kb)
+    num_kb = k.shape[1] // kb
+    # (num_blocks, B, block, H, D): scan/map over the leading axis.
+    kblocks = k.reshape(b, num_kb, kb, h, d).swapaxes(0, 1)
+    vblocks = v.reshape(b, num_kb, kb, h, d).swapaxes(0, 1)
+    key_valid = (jnp.arange(num_kb * kb) < nk).reshape(num_kb, kb)
+
+    def query_block(qblk):
+        # Remat the key step: backward recomputes each block's scores instead of
+        # storing all of them, which would rebuild the full score matrix.
+        @jax.checkpoint
+        def key_step(carry, xs):
+            acc, row_max, row_sum = carry  # (B,qb,H,D), (B,H,qb), (B,H,qb), all f32
+            kblk, vblk, valid = xs
+            s = jnp.einsum("bqhd,bkhd->bhqk", qblk, kblk).astype(jnp.float32)
+            s = jnp.where(valid[None, None, None, :], s, -jnp.inf)
+            new_max = jnp.maximum(row_max, s.max(axis=-1))
+            correction = jnp.exp(row_max - new_max)
+            p = jnp.exp(s - new_max[..., None])
+            row_sum = row_sum * correction + p.sum(axis=-1)
+            pv = jnp.einsum("bhqk,bkhd->bqhd", p.astype(vblk.dtype), vblk)
+            acc = acc * correction.swapaxes(1, 2)[..., None] + pv.astype(jnp.float32)
+            return (acc, new_max, row_sum), None
+
+        init = (
+            jnp.zeros((b, qb, h, d), jnp.float32),
+            jnp.full((b, h, qb), -jnp.inf, jnp.float32),
+            jnp.zeros((b, h, qb), jnp.float32),
+        )
+        (acc, _, row_sum), _ = jax.lax.scan(key_step, init, (kblocks, vblocks, key_valid))
+        return (acc / row_sum.swapaxes(1, 2)[..., None]).astype(v.dtype)
+
+    num_qb = q.shape[1] // qb
+    qblocks = q.reshape(b, num_qb, qb, h, d).swapaxes(0, 1)
+    out = jax.lax.map(query_block, qblocks)  # (num_qb, B, qb, H, D)
+    return out.swapaxes(0, 1).reshape(b, num_qb * qb, h, d)[:, :nq]
+
+
+def cudnn_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+    return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+
+
+def get_attention(name: str, block_size: int = 512) -> AttentionFn:
+    if name == "xla":
+        return xla_attention
+    if name == "blocked":
+        return functools.partial(blocked_attention, block_size=block_size)
+    if name == "cudnn":
+        return cudnn_attention
+    raise ConfigError(f"model.attention must be one of {IMPLEMENTATIONS}, got {name!r}")

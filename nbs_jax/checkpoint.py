@@ -1,0 +1,130 @@
+"""Checkpoints: an orbax CheckpointManager directory with named items.
+
+Layout (one step directory per save, under `<workdir>/checkpoints/`):
+
+    <step>/params      model parameters (StandardSave)
+    <step>/opt_state   optimizer state (training checkpoints only)
+    <step>/data        grain iterator state (training checkpoints only)
+    <step>/config      the full config as JSON
+    <step>/meta        step, wall time, anything else small (JSON)
+
+Parameters are their own item, so that inference restores them without
+knowing the optimizer, and a converted encoder is a checkpoint like any other.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import flax.linen as nn
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from nbs_jax.config import ConfigDict, config_from_dict, config_to_dict
+from nbs_jax.errors import CheckpointError
+
+CHECKPOINT_SUBDIR = "checkpoints"
+
+
+def find_checkpoint(path: str | Path) -> tuple[Path, int]:
+    """A workdir, a manager root, or a step directory -> (manager root, step)."""
+    p = Path(path).expanduser().resolve()
+    if not p.exists():
+        raise CheckpointError(f"checkpoint path does not exist: {p}")
+    if (p / CHECKPOINT_SUBDIR).is_dir():
+        p = p / CHECKPOINT_SUBDIR
+    if (p / "params").is_dir() and p.name.isdigit():
+        return p.parent, int(p.name)
+    steps = sorted(int(d.name) for d in p.iterdir() if d.is_dir() and d.name.isdigit())
+    steps = [s for s in steps if (p / str(s) / "params").is_dir()]
+    if not steps:
+        raise CheckpointError(f"no checkpoint with a 'params' item found under {p}")
+    return p, steps[-1]
+
+
+def manager(root: str | Path, **options: Any) -> ocp.CheckpointManager:
+    if options.get("read_only"):
+        options.update(create=False, save_interval_steps=0)
+    return ocp.CheckpointManager(
+        Path(root).expanduser().resolve(), options=ocp.CheckpointManagerOptions(**options)
+    )
+
+
+def save_checkpoint(
+    directory: str | Path,
+    step: int,
+    params: Any,
+    config: ConfigDict,
+    *,
+    meta: dict | None = None,
+) -> Path:
+    """Writes a params-only checkpoint to `<directory>/checkpoints/<step>` (the
+    converter's output, tests). Training writes the same layout with more items
+    through its own manager."""
+    root = Path(directory).expanduser().resolve() / CHECKPOINT_SUBDIR
+    with manager(root, enable_async_checkpointing=False) as mngr:
+        mngr.save(
+            step,
+            args=ocp.args.Composite(
+                params=ocp.args.StandardSave(nn.unbox(params)),
+                config=ocp.args.JsonSave(config_to_dict(config)),
+                meta=ocp.args.JsonSave({"step": int(step), **(meta or {})}),
+            ),
+            force=True,
+        )
+        mngr.wait_until_finished()
+    return root / str(step)
+
+
+def load_config_from_checkpoint(path: str | Path) -> ConfigDict:
+    root, step = find_checkpoint(path)
+    with manager(root, read_only=True) as mngr:
+        try:
+            data = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+        except Exception as e:  # orbax raises many types for a missing/corrupt item
+            raise CheckpointError(
+                f"cannot read the config of checkpoint {root / str(step)}: {e}"
+            ) from e
+    config = config_from_dict(data["config"])
+    return config
+
+
+def check_tree_matches(expected: Any, actual: Any, what: str) -> None:
+    """Raises a CheckpointError naming missing, unexpected and mis-shaped params."""
+    exp = {
+        jax.tree_util.keystr(k): v.shape for k, v in jax.tree_util.tree_leaves_with_path(expected)
+    }
+    got = {
+        jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(actual)
+    }
+    missing = sorted(set(exp) - set(got))
+    unexpected = sorted(set(got) - set(exp))
+    shapes = sorted(k for k in set(exp) & set(got) if tuple(exp[k]) != tuple(got[k]))
+    if missing or unexpected or shapes:
+        lines = [f"{what} does not match the model of its config:"]
+        lines += [f"  missing {k}" for k in missing[:20]]
+        lines += [f"  unexpected {k}" for k in unexpected[:20]]
+        lines += [f"  shape of {k}: checkpoint {got[k]} vs model {exp[k]}" for k in shapes[:20]]
+        raise CheckpointError("\n".join(lines))
+
+
+def load_checkpoint(path: str | Path, config: ConfigDict | None = None) -> tuple[ConfigDict, Any]:
+    """Restores (config, params) as host numpy arrays; validates them against
+    the model that the (saved or given) config builds."""
+    from nbs_jax.model import abstract_params  # model imports config; avoid a cycle
+
+    root, step = find_checkpoint(path)
+    config = config or load_config_from_checkpoint(path)
+    expected = nn.unbox(abstract_params(config))
+    with manager(root, read_only=True) as mngr:
+        try:
+            restored = mngr.restore(
+                step, args=ocp.args.Composite(params=ocp.args.StandardRestore())
+            )
+        except Exception as e:
+            raise CheckpointError(f"cannot restore params from {root / str(step)}: {e}") from e
+    params = jax.tree.map(np.asarray, restored["params"])
+    check_tree_matches(expected, params, f"checkpoint {root / str(step)}")
+    return config, params

@@ -1,0 +1,1 @@
+"""`nbs` subcommands: one module each, defining `add_arguments(parser)` and `run(args)`."""

@@ -1,0 +1,361 @@
+"""Python-file configs with strict command-line overrides.
+
+A config is a Python file in `configs/` that defines `get_config()` and returns
+an `ml_collections.ConfigDict`, usually by starting from `base_config()` and
+changing a few values. Configs are locked after loading, so a misspelled key in
+a file or in `--set a.b=value` is an error that names the key instead of a
+silently ignored setting. Every checkpoint stores its config as JSON next to it.
+"""
+
+from __future__ import annotations
+
+import ast
+import difflib
+import importlib.util
+import json
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import ml_collections
+
+from nbs_jax.errors import ConfigError
+
+ConfigDict = ml_collections.ConfigDict
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+def base_config() -> ConfigDict:
+    """Every key a config may set, with defaults for the paper's ViT-L model.
+
+    Sections belong to the module that reads them: `model` to `nbs_jax.model`,
+    `loss` to `nbs_jax.losses`, `optim` to `nbs_jax.optim`, `data` to
+    `nbs_jax.data`, `train`/`mesh`/`checkpoint` to `nbs_jax.train`.
+    """
+    c = ConfigDict()
+    c.name = "nbs"
+    c.seed = 0
+    # (H, W) of the model's native input; both must be multiples of patch_size.
+    c.resolution = (546, 966)
+
+    c.model = ConfigDict()
+    c.model.size = "L"  # one of nbs_jax.vit.VIT_SIZES; width etc. follow from it
+    # Non-zero values override the size's width/depth/heads/MLP width.
+    c.model.width = 0
+    c.model.depth = 0
+    c.model.num_heads = 0
+    c.model.mlp_dim = 0
+    c.model.layerscale_init = 1e-5  # DINOv2's value
+    c.model.patch_size = 14
+    c.model.num_registers = 4
+    c.model.pos_grid = 148  # learned square PE grid, resampled to the token grid
+    c.model.view_embedding = True  # learned left/right embedding (see model.py)
+    # "nbs" (paper), "da3" (Depth Anything 3), "all_local", "all_global", or a
+    # tuple of 0-based global layer indices.
+    c.model.attention_schedule = "nbs"
+    c.model.attention = "xla"  # "xla" | "blocked" | "cudnn"
+    c.model.attention_block_size = 512  # key/query block for "blocked"
+    c.model.dtype = "float32"  # compute dtype; params stay float32
+    c.model.remat = False  # rematerialise each transformer block
+    c.model.decoder = ConfigDict()
+    c.model.decoder.features = 256
+    # DINOv2/mmseg post-process channels: 351.8 M params in total for ViT-L,
+    # the closest to the paper's 351.5 M (Depth-Anything-V2 uses 256,512,1024,1024).
+    c.model.decoder.out_channels = (128, 256, 512, 1024)
+    c.model.decoder.layers = ()  # 0-based encoder layers; () = default for the size
+    # Initial normalised disparity; sigmoid(0) * W would start at W/2.
+    c.model.decoder.init_disparity = 0.05
+
+    c.loss = ConfigDict()
+    c.loss.gm_weight = 1.0  # paper: plain sum of L1 and gradient matching
+    c.loss.gm_scales = 4
+    # "per_image": each term is normalised by its own image's valid count (the
+    # paper's formula per image), then averaged over images; "pooled": one
+    # normalisation by the valid count of the whole batch.
+    c.loss.reduction = "per_image"
+
+    # Read by nbs_jax.optim.build_optimizer.
+    c.optim = ConfigDict()
+    c.optim.optimizer = "muon_adamw"  # "muon_adamw" (paper) | "adamw" (everything on AdamW)
+    c.optim.peak_lr = 1.46e-4  # paper
+    c.optim.warmup_steps = 7000  # paper: linear warmup from 0
+    c.optim.total_steps = 170_000  # paper, stage 1; the cosine ends here
+    c.optim.end_lr_ratio = 0.0  # cosine floor / peak; the paper gives none
+    c.optim.weight_decay = 0.05  # our choice (the paper gives none); kernels only
+    c.optim.clip_norm = 1.0  # our choice; global gradient norm, <= 0 disables
+    # ((path_prefix, multiplier), ...); the longest matching prefix wins, e.g.
+    # (("encoder", 0.1),) for the paper's high-resolution stage.
+    c.optim.lr_multipliers = ()
+    c.optim.muon_on_convs = False  # decoder conv kernels on Muon too
+    c.optim.muon = ConfigDict()
+    c.optim.muon.beta = 0.95
+    c.optim.muon.nesterov = True
+    c.optim.muon.ns_steps = 5
+    c.optim.muon.ns_dtype = "auto"  # "auto" (bf16 on accelerators, fp32 on CPU) | dtype name
+    # "moonshot": rms_coeff * sqrt(max(fan_in, fan_out)), AdamW's LR carries over;
+    # "keller": sqrt(max(1, fan_out / fan_in)), wants lr_scale ~ 0.02 / peak_lr.
+    c.optim.muon.scale_rule = "moonshot"
+    c.optim.muon.rms_coeff = 0.2
+    c.optim.muon.lr_scale = 1.0  # Muon's LR / peak_lr
+    c.optim.muon.bias_correction = False  # True: optax.contrib.muon's convention
+    c.optim.adamw = ConfigDict()
+    c.optim.adamw.b1 = 0.9
+    c.optim.adamw.b2 = 0.95
+    c.optim.adamw.eps = 1e-8
+
+    # Read by nbs_jax.train.mesh / partitioning: the device mesh and the layout on it.
+    c.mesh = ConfigDict()
+    # Devices per slice along (data, fsdp, tensor); one may be -1 (the rest).
+    c.mesh.data = -1
+    c.mesh.fsdp = 1
+    c.mesh.tensor = 1
+    # Slices (TPU multislice; processes elsewhere) along each axis; all 1 = one slice.
+    c.mesh.dcn_data = 1
+    c.mesh.dcn_fsdp = 1
+    c.mesh.dcn_tensor = 1
+    # Logical axes -> mesh axes: "auto" (the preset using every mesh axis > 1),
+    # "dp", "fsdp", "tp", "fsdp_tp", or ((logical_axis, mesh_axes), ...).
+    c.mesh.rules = "auto"
+    # Under fsdp, a leaf that no rule shards gets its largest divisible axis
+    # split if it has at least this many elements.
+    c.mesh.fsdp_min_size = 2**16
+
+    # Read by nbs_jax.train.loop.
+    c.train = ConfigDict()
+    c.train.steps = 170_000  # paper, stage 1: the run ends after this many steps
+    # Global batch in stereo pairs. Our choice: the paper gives none (128 A100s, 1 each).
+    c.train.batch_size = 128
+    c.train.microbatches = 1  # gradient accumulation: batch_size / microbatches at a time
+    c.train.log_every = 50  # steps between log records (stdout, JSONL, TensorBoard)
+    c.train.progress_bar = True
+    c.train.tensorboard = True
+
+    # Read by nbs_jax.train.loop: orbax CheckpointManager under <workdir>/checkpoints.
+    c.checkpoint = ConfigDict()
+    c.checkpoint.every = 1000  # steps between saves; the last step is always saved
+    c.checkpoint.keep = 3  # keep the last N saves
+    c.checkpoint.async_save = True
+
+    # Read by nbs_jax.train.loop: periodic held-out evaluation (nbs_jax.metrics).
+    c.eval = ConfigDict()
+    c.eval.every = 5000  # steps; 0 = never
+    # A source spec for nbs_jax.data.open_source (resized to `resolution`), or
+    # "" for procedural synthetic pairs at `resolution` with seed `eval.seed`.
+    c.eval.data = ""
+    c.eval.samples = 64  # the first N pairs of the source
+    c.eval.batch_size = 8
+    c.eval.seed = 1_000_003  # disjoint from training seeds
+
+    # Read by nbs_jax.train.init_from: start from another checkpoint (moving
+    # between stages); the optimizer state always starts fresh.
+    c.init_from = ConfigDict()
+    c.init_from.checkpoint = ""  # a workdir, checkpoint root or step dir; "" = random init
+    c.init_from.parts = "all"  # "all", or parameter path prefixes such as ("encoder",)
+    # A positional grid of another size is "resample"d (antialiased bicubic),
+    # or refused with "exact".
+    c.init_from.pos_embed = "resample"
+
+    return c
+
+
+def model_only_config(config: ConfigDict) -> ConfigDict:
+    """The part of a config that fixes the network (for checkpoints and export)."""
+    out = ConfigDict()
+    out.resolution = config.resolution
+    out.model = config.model
+    return out
+
+
+def _load_module(path: Path):
+    spec = importlib.util.spec_from_file_location(f"nbs_config_{path.stem}", path)
+    if spec is None or spec.loader is None:
+        raise ConfigError(f"cannot import config file {path}")
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except Exception as e:  # a broken config file is user input
+        raise ConfigError(f"error while executing config file {path}: {e!r}") from e
+    return module
+
+
+def resolve_config_path(path: str | Path) -> Path:
+    """Accepts a path, or a bare name of a file in `configs/` (`nbs_vitl_966x546`)."""
+    p = Path(path)
+    candidates = [p, p.with_suffix(".py"), CONFIG_DIR / p, (CONFIG_DIR / p).with_suffix(".py")]
+    for c in candidates:
+        if c.is_file():
+            return c
+    known = sorted(f.stem for f in CONFIG_DIR.glob("*.py") if not f.stem.startswith("_"))
+    raise ConfigError(f"config file not found: {path} (known configs: {', '.join(known)})")
+
+
+def load_config(path: str | Path, overrides: Iterable[str] = ()) -> ConfigDict:
+    """Loads `get_config()` from a config file and applies `a.b=value` overrides."""
+    if str(path).endswith(".json"):
+        return apply_overrides(load_config_json(path), overrides)
+    file = resolve_config_path(path)
+    module = _load_module(file)
+    if not hasattr(module, "get_config"):
+        raise ConfigError(f"config file {file} defines no get_config()")
+    try:
+        config = module.get_config()
+    except (AttributeError, KeyError) as e:  # a locked ConfigDict rejecting a key
+        raise ConfigError(f"config file {file}: {e}") from e
+    if not isinstance(config, ConfigDict):
+        raise ConfigError(f"get_config() in {file} must return a ConfigDict")
+    return apply_overrides(_strict(config), overrides)
+
+
+def _strict(config: ConfigDict) -> ConfigDict:
+    """Locked (unknown keys are errors) but not type-safe in ml_collections' sense:
+    `_coerce` decides which type changes an override may make (e.g. a named
+    attention schedule to a tuple of layers)."""
+    out = ConfigDict(config.to_dict(), type_safe=False)
+    out.lock()
+    return out
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text  # bare strings: --set model.attention=blocked
+
+
+def _coerce(key: str, old: Any, new: Any) -> Any:
+    """Keeps a key's type stable so that `--set` cannot change its meaning."""
+    if old is None or new is None:
+        return new
+    if isinstance(old, bool):
+        if isinstance(new, bool):
+            return new
+        if isinstance(new, str) and new.lower() in ("true", "false"):
+            return new.lower() == "true"
+    elif isinstance(old, int) and isinstance(new, int) and not isinstance(new, bool):
+        return new
+    elif isinstance(old, float) and isinstance(new, (int, float)) and not isinstance(new, bool):
+        return float(new)
+    elif isinstance(old, str) and isinstance(new, str):
+        return new
+    elif isinstance(old, (tuple, list)) and isinstance(new, (tuple, list)):
+        return tuple(new)
+    elif isinstance(old, (tuple, list)) and isinstance(new, (int, float)) and not old:
+        return (new,)
+    elif isinstance(old, str) and isinstance(new, (tuple, list)):
+        return tuple(new)  # e.g. attention_schedule="nbs" -> (7, 9, 11)
+    elif isinstance(old, (tuple, list)) and isinstance(new, str):
+        return new  # e.g. attention_schedule=(7, 9) -> "da3"
+    raise ConfigError(
+        f"--set {key}: expected a value like {old!r} ({type(old).__name__}), got {new!r}"
+    )
+
+
+def _lookup_error(config: ConfigDict, key: str, part: str) -> ConfigError:
+    options = sorted(config.keys())
+    close = difflib.get_close_matches(part, options, n=3)
+    hint = f"; did you mean {', '.join(close)}?" if close else f"; valid keys: {', '.join(options)}"
+    return ConfigError(f"unknown config key '{key}'{hint}")
+
+
+def set_value(config: ConfigDict, key: str, value: Any) -> None:
+    """Sets a dotted key that must already exist, coercing to its type."""
+    *parents, leaf = key.split(".")
+    node = config
+    for i, part in enumerate(parents):
+        if part not in node:
+            raise _lookup_error(node, ".".join(parents[: i + 1]), part)
+        node = node[part]
+        if not isinstance(node, ConfigDict):
+            raise ConfigError(
+                f"config key '{'.'.join(parents[: i + 1])}' is a value, not a section"
+            )
+    if leaf not in node:
+        raise _lookup_error(node, key, leaf)
+    if isinstance(node[leaf], ConfigDict):
+        raise ConfigError(f"config key '{key}' is a section; set one of its keys instead")
+    with node.unlocked():
+        node[leaf] = _coerce(key, node[leaf], value)
+
+
+def apply_overrides(config: ConfigDict, overrides: Iterable[str]) -> ConfigDict:
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override '{item}' is not of the form key=value")
+        key, text = item.split("=", 1)
+        set_value(config, key.strip(), _parse_value(text.strip()))
+    return config
+
+
+def _to_jsonable(value: Any) -> Any:
+    if isinstance(value, ConfigDict):
+        return {k: _to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, dict):
+        return {k: _to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (tuple, list)):
+        return [_to_jsonable(v) for v in value]
+    return value
+
+
+def config_to_dict(config: ConfigDict) -> dict:
+    return _to_jsonable(config)
+
+
+def save_config(config: ConfigDict, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(config_to_dict(config), indent=2, sort_keys=True))
+
+
+def _from_jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return ConfigDict({k: _from_jsonable(v) for k, v in value.items()})
+    if isinstance(value, list):
+        return tuple(_from_jsonable(v) for v in value)
+    return value
+
+
+def config_from_dict(data: dict) -> ConfigDict:
+    """Rebuilds a saved config on top of `base_config()`, so that configs saved by
+    older versions gain new keys with their defaults."""
+    config = base_config()
+    _merge(config, _from_jsonable(data), prefix="")
+    return _strict(config)
+
+
+def _merge(dst: ConfigDict, src: ConfigDict, prefix: str) -> None:
+    for key, value in src.items():
+        name = f"{prefix}{key}"
+        if key not in dst:
+            with dst.unlocked():  # configs may add their own sections (e.g. stages)
+                dst[key] = value
+            continue
+        if isinstance(dst[key], ConfigDict) and isinstance(value, ConfigDict):
+            _merge(dst[key], value, prefix=f"{name}.")
+        else:
+            with dst.unlocked():
+                dst[key] = value
+
+
+def load_config_json(path: str | Path) -> ConfigDict:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file not found: {p}")
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"config file {p} is not valid JSON: {e}") from e
+    return _strict(config_from_dict(data))
+
+
+def parse_resolution(text: str | Sequence[int]) -> tuple[int, int]:
+    """'546x966' (H x W) or a pair -> (H, W)."""
+    if isinstance(text, str):
+        parts = text.lower().replace(",", "x").split("x")
+        try:
+            h, w = (int(p) for p in parts)
+        except ValueError as e:
+            raise ConfigError(f"resolution '{text}' is not of the form HxW") from e
+    else:
+        h, w = (int(v) for v in text)
+    if h <= 0 or w <= 0:
+        raise ConfigError(f"resolution must be positive, got {h}x{w}")
+    return h, w

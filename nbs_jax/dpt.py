@@ -1,0 +1,146 @@
+"""DPT decoder (Ranftl et al. 2021), laid out as in Depth-Anything-V2.
+
+Four encoder layers' patch tokens -> reassemble (1x1 projection, then
+resize to strides 4, 8, 16, 32 of the patch grid's x4, x2, x1, x0.5) ->
+3x3 projection to `features` -> fusion blocks from coarse to fine -> head.
+The head ends in a sigmoid: the network predicts disparity normalised by the
+image width, so the representation does not depend on the input resolution.
+
+Bilinear resizes use half-pixel centres (as jax.image.resize) where the torch
+reference uses align_corners=True; the decoder is trained from scratch, so
+nothing has to match it numerically.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _conv(features: int, kernel: int, dtype, name: str, stride: int = 1, bias: bool = True):
+    pad = (kernel - 1) // 2
+    return nn.Conv(
+        features,
+        (kernel, kernel),
+        strides=(stride, stride),
+        padding=((pad, pad), (pad, pad)),
+        use_bias=bias,
+        dtype=dtype,
+        kernel_init=nn.with_logical_partitioning(
+            nn.initializers.lecun_normal(), (None, None, "conv_in", "conv_out")
+        ),
+        bias_init=nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)),
+        name=name,
+    )
+
+
+def _linear_weights(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    # Half-pixel centres, clamped at the borders: jax.image.resize's "bilinear".
+    src = np.clip((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0, n_in - 1)
+    lo = np.floor(src).astype(np.int32)
+    hi = np.minimum(lo + 1, n_in - 1)
+    return lo, hi, (src - lo).astype(np.float32)
+
+
+def _resize(x: jax.Array, size: tuple[int, int]) -> jax.Array:
+    """Bilinear resize of (B, H, W, C) as two 2-tap gathers per axis.
+
+    jax.image.resize contracts with dense (out, in) weight matrices, which at
+    the head's full resolution costs ~100 GFLOP of mostly zeros for ViT-L.
+    """
+    for axis, n_out in ((1, size[0]), (2, size[1])):
+        n_in = x.shape[axis]
+        if n_in == n_out:
+            continue
+        lo, hi, frac = _linear_weights(n_in, n_out)
+        shape = [1] * x.ndim
+        shape[axis] = n_out
+        frac = jnp.asarray(frac, x.dtype).reshape(shape)
+        x = jnp.take(x, lo, axis=axis) * (1 - frac) + jnp.take(x, hi, axis=axis) * frac
+    return x
+
+
+class ResidualConvUnit(nn.Module):
+    features: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = _conv(self.features, 3, self.dtype, "conv1")(nn.relu(x))
+        y = _conv(self.features, 3, self.dtype, "conv2")(nn.relu(y))
+        return x + y
+
+
+class FusionBlock(nn.Module):
+    features: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, skip: jax.Array | None, size: tuple[int, int]) -> jax.Array:
+        if skip is not None:
+            x = x + ResidualConvUnit(self.features, self.dtype, name="res1")(skip)
+        x = ResidualConvUnit(self.features, self.dtype, name="res2")(x)
+        x = _resize(x, size)
+        return _conv(self.features, 1, self.dtype, "out_conv")(x)
+
+
+class DPT(nn.Module):
+    features: int = 256
+    out_channels: Sequence[int] = (128, 256, 512, 1024)
+    patch_size: int = 14
+    init_disparity: float = 0.05
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, tokens: Sequence[jax.Array], grid: tuple[int, int]) -> jax.Array:
+        """tokens: four (B, h*w, D) patch-token maps. Returns normalised disparity
+        (B, h*p, w*p) in (0, 1), in float32."""
+        h, w = grid
+        feats = []
+        for i, (t, ch) in enumerate(zip(tokens, self.out_channels, strict=True)):
+            x = t.reshape(t.shape[0], h, w, t.shape[-1])
+            x = _conv(ch, 1, self.dtype, f"project_{i}")(x)
+            if i < 2:  # x4 and x2 upsampling by transposed convolution
+                s = 4 if i == 0 else 2
+                x = nn.ConvTranspose(
+                    ch,
+                    (s, s),
+                    strides=(s, s),
+                    dtype=self.dtype,
+                    kernel_init=nn.with_logical_partitioning(
+                        nn.initializers.lecun_normal(), (None, None, "conv_in", "conv_out")
+                    ),
+                    bias_init=nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)),
+                    name=f"resize_{i}",
+                )(x)
+            elif i == 3:
+                x = _conv(ch, 3, self.dtype, f"resize_{i}", stride=2)(x)
+            feats.append(_conv(self.features, 3, self.dtype, f"layer_rn_{i}", bias=False)(x))
+
+        sizes = [f.shape[1:3] for f in feats]
+        path = FusionBlock(self.features, self.dtype, name="fusion_3")(feats[3], None, sizes[2])
+        path = FusionBlock(self.features, self.dtype, name="fusion_2")(path, feats[2], sizes[1])
+        path = FusionBlock(self.features, self.dtype, name="fusion_1")(path, feats[1], sizes[0])
+        size0 = (2 * sizes[0][0], 2 * sizes[0][1])
+        path = FusionBlock(self.features, self.dtype, name="fusion_0")(path, feats[0], size0)
+
+        x = _conv(self.features // 2, 3, self.dtype, "head_conv1")(path)
+        x = _resize(x, (h * self.patch_size, w * self.patch_size))
+        x = nn.relu(_conv(32, 3, self.dtype, "head_conv2")(x))
+        # Start near `init_disparity` * W: sigmoid(0) * W = W/2 would be a poor start.
+        logit = float(np.log(self.init_disparity / (1 - self.init_disparity)))
+        x = nn.Conv(
+            1,
+            (1, 1),
+            dtype=self.dtype,
+            kernel_init=nn.with_logical_partitioning(
+                nn.initializers.normal(1e-3), (None, None, "conv_in", "conv_out")
+            ),
+            bias_init=nn.with_logical_partitioning(nn.initializers.constant(logit), ("conv_out",)),
+            name="head_conv3",
+        )(x)
+        return jax.nn.sigmoid(x[..., 0].astype(jnp.float32))

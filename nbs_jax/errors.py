@@ -1,0 +1,26 @@
+"""User-facing errors.
+
+Anything a user can cause (a bad config key, a corrupt file, mismatched image
+sizes, a wrong checkpoint) raises a subclass of `NbsError` with a message that
+names the problem. The CLI prints these as one line instead of a traceback.
+"""
+
+
+class NbsError(Exception):
+    """Base class for errors caused by user input rather than by a bug."""
+
+
+class ConfigError(NbsError):
+    """A config file or override is invalid (unknown key, wrong type, ...)."""
+
+
+class DataError(NbsError):
+    """A dataset file is missing, unreadable or inconsistent."""
+
+
+class CheckpointError(NbsError):
+    """A checkpoint is missing, corrupt, or does not match the config."""
+
+
+class InputError(NbsError):
+    """An input image or argument is unusable (wrong size, unreadable, ...)."""

@@ -1,0 +1,140 @@
+"""NBS: one ViT over both rectified views, a DPT decoder on the left view.
+
+    disparity = W * sigmoid(DPT(encoder(left, right)[left tokens]))
+
+There is no cost volume, no 3D convolution and no iterative refinement. A
+monocular run passes a zero right image; nothing is special-cased for it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from nbs_jax.config import ConfigDict
+from nbs_jax.dpt import DPT
+from nbs_jax.errors import ConfigError, InputError
+from nbs_jax.vit import VIT_SIZES, Encoder, ViTSize, default_decoder_layers, global_layers
+
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
+DTYPE_ALIASES = {"fp32": "float32", "bf16": "bfloat16", "fp16": "float16"}
+
+
+def parse_dtype(name: str) -> jnp.dtype:
+    name = DTYPE_ALIASES.get(name, name)
+    if name not in DTYPES:
+        raise ConfigError(
+            f"dtype must be one of {sorted(DTYPES)} (or fp32/bf16/fp16), got {name!r}"
+        )
+    return DTYPES[name]
+
+
+class NBS(nn.Module):
+    encoder: Encoder
+    decoder: DPT
+    decoder_layers: tuple[int, ...]
+
+    def __call__(self, left: jax.Array, right: jax.Array) -> jax.Array:
+        """left, right: (B, H, W, 3) in [0, 1]. Returns disparity in pixels, (B, H, W) f32."""
+        if left.shape != right.shape:
+            raise InputError(f"left and right shapes differ: {left.shape} vs {right.shape}")
+        if left.ndim != 4 or left.shape[-1] != 3:
+            raise InputError(f"expected images of shape (B, H, W, 3), got {left.shape}")
+        images = jnp.stack([left, right], axis=1)
+        layers = self.encoder(images, self.decoder_layers)
+        prefix = 1 + self.encoder.num_registers
+        left_patches = [t[:, 0, prefix:] for t in layers]
+        p = self.encoder.patch_size
+        grid = (left.shape[1] // p, left.shape[2] // p)
+        return self.decoder(left_patches, grid) * left.shape[2]
+
+
+def vit_size(model_config: ConfigDict) -> ViTSize:
+    if model_config.size not in VIT_SIZES:
+        raise ConfigError(
+            f"model.size must be one of {sorted(VIT_SIZES)}, got {model_config.size!r}"
+        )
+    size = VIT_SIZES[model_config.size]
+    overrides = {k: model_config.get(k, 0) for k in ("width", "depth", "num_heads", "mlp_dim")}
+    return ViTSize(**{k: (v or getattr(size, k)) for k, v in overrides.items()})
+
+
+def build_encoder(model_config: ConfigDict, **overrides: Any) -> Encoder:
+    size = vit_size(model_config)
+    if size.width % size.num_heads:
+        raise ConfigError(f"width {size.width} is not divisible by num_heads {size.num_heads}")
+    kwargs = dict(
+        width=size.width,
+        depth=size.depth,
+        num_heads=size.num_heads,
+        mlp_dim=size.mlp_dim,
+        patch_size=model_config.patch_size,
+        num_registers=model_config.num_registers,
+        pos_grid=model_config.pos_grid,
+        global_layers=global_layers(model_config.attention_schedule, size.depth),
+        view_embedding=model_config.view_embedding,
+        attention=model_config.attention,
+        block_size=model_config.attention_block_size,
+        layerscale_init=model_config.get("layerscale_init", 1e-5),
+        remat=model_config.remat,
+        dtype=parse_dtype(model_config.dtype),
+    )
+    kwargs.update(overrides)
+    return Encoder(**kwargs)
+
+
+def build_model(config: ConfigDict, **overrides: Any) -> NBS:
+    """The model of `config`. `overrides` replace encoder fields at build time
+    (e.g. attention="blocked" or dtype=jnp.bfloat16 for inference)."""
+    m = config.model
+    dec = m.decoder
+    encoder = build_encoder(m, **overrides)
+    layers = tuple(dec.layers) or default_decoder_layers(encoder.depth)
+    if len(layers) != 4 or any(not 0 <= i < encoder.depth for i in layers):
+        raise ConfigError(
+            f"model.decoder.layers must be 4 indices in [0, {encoder.depth}), got {layers}"
+        )
+    if len(dec.out_channels) != 4:
+        raise ConfigError(f"model.decoder.out_channels must have 4 entries, got {dec.out_channels}")
+    decoder = DPT(
+        features=dec.features,
+        out_channels=tuple(dec.out_channels),
+        patch_size=m.patch_size,
+        init_disparity=dec.init_disparity,
+        dtype=encoder.dtype,
+    )
+    return NBS(encoder=encoder, decoder=decoder, decoder_layers=layers)
+
+
+def dummy_inputs(
+    config: ConfigDict, batch: int = 1, resolution=None
+) -> tuple[jax.Array, jax.Array]:
+    h, w = resolution or config.resolution
+    x = jnp.zeros((batch, h, w, 3), jnp.float32)
+    return x, x
+
+
+def init_params(config: ConfigDict, rng: jax.Array, model: NBS | None = None) -> dict:
+    """Initial parameters (unboxed, fp32) at the config's resolution."""
+    model = model or build_model(config)
+    variables = model.init(rng, *dummy_inputs(config))
+    return nn.unbox(variables["params"])
+
+
+def abstract_params(config: ConfigDict, model: NBS | None = None):
+    """Parameter shapes/dtypes with their logical axis names, without allocating them."""
+    model = model or build_model(config)
+    boxed = jax.eval_shape(lambda r: model.init(r, *dummy_inputs(config)), jax.random.key(0))
+    return boxed["params"]
+
+
+def param_logical_axes(config: ConfigDict, model: NBS | None = None):
+    """A pytree like the params holding each leaf's logical axes (a PartitionSpec)."""
+    return nn.get_partition_spec(abstract_params(config, model))
+
+
+def count_params(params) -> int:
+    return sum(int(x.size) for x in jax.tree.leaves(nn.unbox(params)))

@@ -1,0 +1,176 @@
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nbs_jax.config import load_config
+from nbs_jax.errors import ConfigError, InputError
+from nbs_jax.model import abstract_params, build_model, count_params, init_params
+from nbs_jax.vit import default_decoder_layers, global_layers
+
+
+def tiny_config(*overrides):
+    return load_config("nbs_tiny", ["model.size=test", "resolution=(56, 84)", *overrides])
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    config = tiny_config()
+    return config, build_model(config), init_params(config, jax.random.key(0))
+
+
+def images(shape, seed=0):
+    k1, k2 = jax.random.split(jax.random.key(seed))
+    return jax.random.uniform(k1, shape), jax.random.uniform(k2, shape)
+
+
+def test_vitl_parameter_count_matches_paper():
+    n = count_params(abstract_params(load_config("nbs_vitl_966x546")))
+    assert abs(n - 351.5e6) / 351.5e6 < 0.015, n
+
+
+def test_highres_config_has_296_grid():
+    params = abstract_params(load_config("nbs_vitl_1932x1330"))
+    assert params["encoder"]["pos_embed"].value.shape == (296, 296, 1024)
+
+
+@pytest.mark.parametrize("hw", [(56, 84), (70, 42), (28, 28), (42, 126)])
+def test_shapes_and_range_at_several_resolutions(tiny, hw):
+    config, model, params = tiny
+    left, right = images((2, *hw, 3))
+    disp = model.apply({"params": params}, left, right)
+    assert disp.shape == (2, *hw) and disp.dtype == jnp.float32
+    assert bool(jnp.all(disp >= 0)) and bool(jnp.all(disp <= hw[1]))
+
+
+def test_initial_disparity_is_small(tiny):
+    config, model, params = tiny
+    disp = model.apply({"params": params}, *images((1, 56, 84, 3)))
+    expected = config.model.decoder.init_disparity * 84
+    np.testing.assert_allclose(np.asarray(disp), expected, rtol=0.2)
+
+
+@pytest.mark.parametrize("hw", [(57, 84), (56, 90), (7, 7)])
+def test_non_multiple_of_patch_size_is_rejected(tiny, hw):
+    config, model, params = tiny
+    with pytest.raises(InputError, match="patch"):
+        model.apply({"params": params}, *images((1, *hw, 3)))
+
+
+def test_mismatched_views_are_rejected(tiny):
+    config, model, params = tiny
+    with pytest.raises(InputError, match="differ"):
+        model.apply({"params": params}, jnp.zeros((1, 56, 84, 3)), jnp.zeros((1, 56, 70, 3)))
+
+
+def _grad_wrt_right(config):
+    model = build_model(config)
+    params = init_params(config, jax.random.key(0))
+    left, right = images((1, 56, 84, 3), seed=3)
+    return jax.grad(lambda r: model.apply({"params": params}, left, r).sum())(right)
+
+
+def test_local_layers_leak_nothing_across_views():
+    # LayerScale at 1 so that every path carries signal.
+    grad = _grad_wrt_right(
+        tiny_config("model.attention_schedule=all_local", "model.layerscale_init=1.0")
+    )
+    assert float(jnp.abs(grad).max()) == 0.0
+
+
+def test_global_layers_read_the_right_view():
+    grad = _grad_wrt_right(tiny_config("model.layerscale_init=1.0"))
+    assert float(jnp.abs(grad).max()) > 0.0
+
+
+def _slot_tokens(config, a, b):
+    """Tokens of image `a` when it sits in slot 0, and when it sits in slot 1."""
+    model = build_model(config)
+    params = init_params(config, jax.random.key(0))
+    enc = model.encoder
+    run = lambda x: enc.apply({"params": params["encoder"]}, x, (enc.depth - 1,))[0]
+    first = run(jnp.stack([a, b], axis=1))[:, 0]
+    second = run(jnp.stack([b, a], axis=1))[:, 1]
+    return first, second
+
+
+def test_view_embedding_breaks_symmetry():
+    a, b = images((1, 56, 84, 3), seed=5)
+    overrides = ("model.attention_schedule=all_global", "model.layerscale_init=1.0")
+    # Without a view embedding, global attention is permutation-equivariant:
+    # a token cannot tell which image it came from.
+    first, second = _slot_tokens(tiny_config(*overrides, "model.view_embedding=False"), a, b)
+    np.testing.assert_allclose(first, second, atol=1e-5)
+    first, second = _slot_tokens(tiny_config(*overrides), a, b)
+    assert float(jnp.abs(first - second).max()) > 1e-3
+
+
+def test_mono_mode_runs_with_a_zero_right_image(tiny):
+    config, model, params = tiny
+    left, _ = images((1, 56, 84, 3))
+    disp = model.apply({"params": params}, left, jnp.zeros_like(left))
+    assert bool(jnp.all(jnp.isfinite(disp)))
+
+
+def test_bf16_forward_is_close_to_fp32():
+    config = tiny_config("model.layerscale_init=1.0")
+    params = init_params(config, jax.random.key(0))
+    left, right = images((1, 56, 84, 3))
+    fp32 = build_model(config).apply({"params": params}, left, right)
+    bf16 = build_model(config, dtype=jnp.bfloat16).apply({"params": params}, left, right)
+    assert bf16.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(bf16), np.asarray(fp32), rtol=0.05, atol=0.05)
+
+
+def test_blocked_attention_model_equals_xla_model():
+    config = tiny_config("model.layerscale_init=1.0", "model.attention_block_size=16")
+    params = init_params(config, jax.random.key(0))
+    left, right = images((1, 56, 84, 3))
+    xla = build_model(config).apply({"params": params}, left, right)
+    blocked = build_model(config, attention="blocked").apply({"params": params}, left, right)
+    np.testing.assert_allclose(np.asarray(blocked), np.asarray(xla), rtol=1e-5, atol=1e-5)
+
+
+def test_remat_gives_the_same_gradients():
+    config = tiny_config("model.layerscale_init=1.0")
+    params = init_params(config, jax.random.key(0))
+    left, right = images((1, 56, 84, 3))
+    loss = lambda m: jax.grad(lambda p: m.apply({"params": p}, left, right).mean())(params)
+    g1 = loss(build_model(config))
+    g2 = loss(build_model(config, remat=True))
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_schedules():
+    assert global_layers("nbs", 24) == tuple(range(7, 24, 2))
+    assert global_layers("da3", 24) == tuple(range(9, 24, 2))
+    assert global_layers("nbs", 12) == (3, 5, 7, 9, 11)
+    assert global_layers("all_local", 12) == ()
+    assert global_layers((0, 5), 12) == (0, 5)
+    with pytest.raises(ConfigError):
+        global_layers("sometimes", 12)
+    with pytest.raises(ConfigError):
+        global_layers((12,), 12)
+
+
+def test_decoder_layers():
+    assert default_decoder_layers(24) == (4, 11, 17, 23)
+    assert default_decoder_layers(12) == (2, 5, 8, 11)
+    assert default_decoder_layers(4) == (0, 1, 2, 3)
+
+
+def test_params_carry_logical_axes():
+    boxed = abstract_params(tiny_config())
+    enc = boxed["encoder"]
+    assert enc["block_00"]["attn"]["query"]["kernel"].names == ("embed", "heads", "head_dim")
+    assert enc["block_00"]["attn"]["out"]["kernel"].names == ("heads", "head_dim", "embed")
+    assert enc["block_00"]["mlp"]["fc1"]["kernel"].names == ("embed", "mlp")
+    leaves = jax.tree.leaves(boxed, is_leaf=lambda x: isinstance(x, nn.Partitioned))
+    assert all(isinstance(x, nn.Partitioned) for x in leaves)
+
+
+def test_bad_model_config_names_the_key():
+    with pytest.raises(ConfigError, match="model.size"):
+        build_model(tiny_config("model.size=XXL"))
