@@ -55,7 +55,7 @@ def base_config() -> ConfigDict:
     # tuple of 0-based global layer indices.
     c.model.attention_schedule = "nbs"
     c.model.attention = "xla"  # "xla" | "blocked" | "cudnn"
-    c.model.attention_block_size = 512  # key/query block for "blocked"
+    c.model.attention_block_size = 256  # key/query block for "blocked"; 256 is fastest on CPU
     c.model.dtype = "float32"  # compute dtype; params stay float32
     c.model.remat = False  # rematerialise each transformer block
     c.model.decoder = ConfigDict()
@@ -155,6 +155,43 @@ def base_config() -> ConfigDict:
     # A positional grid of another size is "resample"d (antialiased bicubic),
     # or refused with "exact".
     c.init_from.pos_embed = "resample"
+
+    # Read by nbs_jax.data.pipeline. The global batch is train.batch_size; crops
+    # are `resolution`; held-out evaluation data is the `eval` section.
+    c.data = ConfigDict()
+    # ((spec, weight), ...): specs for nbs_jax.data.open_source, weights are
+    # relative. Presets: nbs_jax.data.mixtures (their weights are our choice).
+    # A synthetic spec without h/w renders at `resolution`.
+    c.data.train = (("synthetic:1000000@seed=0", 1.0),)
+    c.data.seed = 0  # shuffling and augmentation
+    c.data.workers = 2  # grain worker processes per host; 0 = in the main process
+    c.data.threads = 1  # read threads per worker (or in the main process)
+    c.data.prefetch = 2  # batches buffered per worker
+    c.data.shuffle_window = 10_000  # the mixed stream is shuffled in windows of this many
+    c.data.skip_bad = False  # replace undecodable samples (counted, logged) instead of failing
+    c.data.augment = ConfigDict()  # nbs_jax.data.augment.AugmentParams
+    c.data.augment.enabled = True  # False: only a random crop
+    c.data.augment.photometric_prob = 1.0
+    c.data.augment.brightness = 0.4  # paper (FoundationStereo's ranges)
+    c.data.augment.contrast = 0.4
+    c.data.augment.saturation = (0.0, 1.4)
+    c.data.augment.hue = 0.5 / 3.141592653589793
+    c.data.augment.gamma = (0.8, 1.2)  # our choice
+    c.data.augment.asymmetric_prob = 0.2
+    c.data.augment.eraser_prob = 0.5
+    c.data.augment.eraser_boxes = (1, 2)
+    c.data.augment.eraser_size = (50, 100)
+    c.data.augment.spatial_prob = 1.0
+    c.data.augment.scale = (-0.2, 0.4)  # log2
+    c.data.augment.stretch = (-0.2, 0.2)  # log2, x and y independently
+    c.data.augment.stretch_prob = 0.8
+    c.data.augment.yjitter = 2  # px of vertical offset of the right crop
+    c.data.augment.flip_prob = 0.0  # view-swapping flip; only samples with right disparity
+    # Disparity curriculum for synthetic sources: the largest disparity grows
+    # linearly from max_disp_start to each source's own max_disp over `steps`.
+    c.data.curriculum = ConfigDict()
+    c.data.curriculum.max_disp_start = 0.0  # 0 = off
+    c.data.curriculum.steps = 0
 
     return c
 

@@ -100,7 +100,7 @@ def _dense_init():
 class Attention(nn.Module):
     num_heads: int
     attention: str = "xla"
-    block_size: int = 512
+    block_size: int = 256
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
@@ -183,7 +183,7 @@ class Block(nn.Module):
     mlp_dim: int
     is_global: bool
     attention: str = "xla"
-    block_size: int = 512
+    block_size: int = 256
     layerscale_init: float = 1e-5
     dtype: jnp.dtype = jnp.float32
 
@@ -213,7 +213,7 @@ class Encoder(nn.Module):
     global_layers: tuple[int, ...] = ()
     view_embedding: bool = True
     attention: str = "xla"
-    block_size: int = 512
+    block_size: int = 256
     layerscale_init: float = 1e-5
     remat: bool = False
     dtype: jnp.dtype = jnp.float32
