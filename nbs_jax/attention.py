@@ -57,20 +57,22 @@ def _pad_to_multiple(x: jax.Array, axis: int, multiple: int) -> jax.Array:
 def blocked_attention(
     q: jax.Array, k: jax.Array, v: jax.Array, *, block_size: int = 256
 ) -> jax.Array:
-    """Memory-efficient attention (Rabe & Staats 2021 / FlashAttention's online softmax)."""
+    """Memory-efficient attention (Rabe & Staats 2021; FlashAttention's online softmax)."""
     b, nq, h, d = q.shape
     nk = k.shape[1]
     qb = min(block_size, nq)
     kb = min(block_size, nk)
     scale = d**-0.5
 
-    q = _pad_to_multiple(q * jnp.asarray(scale, q.dtype), 1, qb)
-    k = _pad_to_multiple(k, 1, kb)
-    v = _pad_to_multiple(v, 1, kb)
-    num_kb = k.shape[1] // kb
-    # (num_blocks, B, block, H, D): scan/map over the leading axis.
-    kblocks = k.reshape(b, num_kb, kb, h, d).swapaxes(0, 1)
-    vblocks = v.reshape(b, num_kb, kb, h, d).swapaxes(0, 1)
+    q, k, v = (x.swapaxes(1, 2) for x in (q, k, v))  # (B, H, N, D)
+    q = _pad_to_multiple(q * jnp.asarray(scale, q.dtype), 2, qb)
+    k = _pad_to_multiple(k, 2, kb)
+    v = _pad_to_multiple(v, 2, kb)
+    num_qb, num_kb = q.shape[2] // qb, k.shape[2] // kb
+    # (num_blocks, B, H, block, D): scan/map over the leading axis.
+    qblocks = q.reshape(b, h, num_qb, qb, d).transpose(2, 0, 1, 3, 4)
+    kblocks = k.reshape(b, h, num_kb, kb, d).transpose(2, 0, 1, 3, 4)
+    vblocks = v.reshape(b, h, num_kb, kb, d).transpose(2, 0, 1, 3, 4)
     key_valid = (jnp.arange(num_kb * kb) < nk).reshape(num_kb, kb)
 
     def query_block(qblk):
@@ -78,30 +80,29 @@ def blocked_attention(
         # storing all of them, which would rebuild the full score matrix.
         @jax.checkpoint
         def key_step(carry, xs):
-            acc, row_max, row_sum = carry  # (B,qb,H,D), (B,H,qb), (B,H,qb), all f32
+            acc, row_max, row_sum = carry  # (B,H,qb,D), (B,H,qb,1), (B,H,qb,1), all f32
             kblk, vblk, valid = xs
-            s = jnp.einsum("bqhd,bkhd->bhqk", qblk, kblk).astype(jnp.float32)
-            s = jnp.where(valid[None, None, None, :], s, -jnp.inf)
-            new_max = jnp.maximum(row_max, s.max(axis=-1))
+            s = jnp.einsum("bhqd,bhkd->bhqk", qblk, kblk).astype(jnp.float32)
+            s = jnp.where(valid, s, -jnp.inf)
+            new_max = jnp.maximum(row_max, s.max(axis=-1, keepdims=True))
             correction = jnp.exp(row_max - new_max)
-            p = jnp.exp(s - new_max[..., None])
-            row_sum = row_sum * correction + p.sum(axis=-1)
-            pv = jnp.einsum("bhqk,bkhd->bqhd", p.astype(vblk.dtype), vblk)
-            acc = acc * correction.swapaxes(1, 2)[..., None] + pv.astype(jnp.float32)
+            p = jnp.exp(s - new_max)
+            row_sum = row_sum * correction + p.sum(axis=-1, keepdims=True)
+            pv = jnp.einsum("bhqk,bhkd->bhqd", p.astype(vblk.dtype), vblk)
+            acc = acc * correction + pv.astype(jnp.float32)
             return (acc, new_max, row_sum), None
 
         init = (
-            jnp.zeros((b, qb, h, d), jnp.float32),
-            jnp.full((b, h, qb), -jnp.inf, jnp.float32),
-            jnp.zeros((b, h, qb), jnp.float32),
+            jnp.zeros((b, h, qb, d), jnp.float32),
+            jnp.full((b, h, qb, 1), -jnp.inf, jnp.float32),
+            jnp.zeros((b, h, qb, 1), jnp.float32),
         )
         (acc, _, row_sum), _ = jax.lax.scan(key_step, init, (kblocks, vblocks, key_valid))
-        return (acc / row_sum.swapaxes(1, 2)[..., None]).astype(v.dtype)
+        return (acc / row_sum).astype(v.dtype)
 
-    num_qb = q.shape[1] // qb
-    qblocks = q.reshape(b, num_qb, qb, h, d).swapaxes(0, 1)
-    out = jax.lax.map(query_block, qblocks)  # (num_qb, B, qb, H, D)
-    return out.swapaxes(0, 1).reshape(b, num_qb * qb, h, d)[:, :nq]
+    out = jax.lax.map(query_block, qblocks)  # (num_qb, B, H, qb, D)
+    out = out.transpose(1, 2, 0, 3, 4).reshape(b, h, num_qb * qb, d)[:, :, :nq]
+    return out.swapaxes(1, 2)
 
 
 def cudnn_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:

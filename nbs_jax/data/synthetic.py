@@ -1,0 +1,553 @@
+"""Procedural stereo scenes with exact ground truth, in numpy/OpenCV.
+
+A scene is a stack of planar layers seen by a rectified camera pair: a
+background plane, sometimes a ground plane, and a few foreground shapes
+(ellipses, polygons, boxes, thin bars). Each layer has a procedural texture
+parameterised by left-image coordinates (u, v) and an affine disparity
+d(u, v) = a + b u + c v, which is exactly how a 3D plane's disparity varies over
+a rectified pinhole pair.
+
+Visibility is geometric in both views:
+
+* left view: per pixel, the layer with the largest disparity (the nearest
+  surface) among those covering it wins (a z-buffer);
+* right view: surface point (u, v) appears at x_r = u - d(u, v), an affine map
+  with inverse u = (x_r + a + c v) / (1 - b). Each layer's polygon is filled at
+  its mapped vertices and its texture is warped through the inverse, then the
+  layers are z-buffered by their disparity again. So nearer surfaces occlude
+  farther ones in the right view too, and content beyond the left frame's right
+  edge (u >= W) still appears in the right view.
+
+Every per-view quantity (u, disparity, texture coordinates) is affine in the
+view's pixels, so a layer costs one `cv2.fillPoly` and one `cv2.warpAffine`
+per view.
+
+A left pixel is non-occluded (`nocc`) when its surface also wins in the right
+view at x - d. With `photometric=False`, right(x - d) equals left(x) on those
+pixels up to bilinear resampling of the texture.
+
+Textures come from a bank of procedural fields built once per process from a
+fixed seed (fractal noise, soft two-tone blobs, repetitive gratings and
+checkers, all with fine grain); each surface shows one through a random
+scale/rotation/offset and a two-colour palette (a low-contrast one for weak
+texture); smooth lighting over the scene, a function of the surface point, gives
+even weak texture some gradient. The finest detail is about 2 px, so matching is
+learnable and the resampling error stays small. Photometric differences between
+the views (per-channel gain/bias, gamma, sensor noise, sometimes blur) are on
+by default.
+
+Everything is drawn from `np.random.default_rng([seed, index])`, so a sample
+depends only on (seed, index) and the scene parameters; `max_disp` can be
+lowered at render time (`render(index, max_disp=...)`) without changing the
+scene layout, which is what the pipeline's disparity curriculum uses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any
+
+import cv2
+import numpy as np
+
+from nbs_jax.errors import ConfigError
+
+# Probabilities of the texture families that are not set by the spec
+# (`weak`, `repeat`); split the remaining mass between noise and blobs.
+_NOISE_SHARE = 0.7
+
+# Finest texture detail in pixels: keeps right-view resampling error small.
+_MIN_CELL = 2
+
+_LUMA = np.array([0.299, 0.587, 0.114])
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticStereo:
+    """A random-access source of procedural stereo pairs.
+
+    Attributes:
+      length: number of samples (indices 0 .. length - 1).
+      seed: scene seed; sample i is a function of (seed, i) only.
+      height, width: image size in pixels (any size >= 8).
+      min_disp, max_disp: disparity range in pixels (max_disp=None -> width / 4).
+      photometric: apply photometric differences between the two views.
+      max_shapes: foreground shapes per scene are drawn from [max_shapes // 3, max_shapes].
+      weak: probability that a layer gets a weak (nearly uniform) texture.
+      repeat: probability that a layer gets a repetitive texture.
+    """
+
+    length: int = 1000
+    seed: int = 0
+    height: int = 154
+    width: int = 280
+    min_disp: float = 1.0
+    max_disp: float | None = None
+    photometric: bool = True
+    max_shapes: int = 10
+    weak: float = 0.15
+    repeat: float = 0.15
+
+    def __post_init__(self):
+        if self.length < 0:
+            raise ConfigError(f"synthetic: length must be >= 0, got {self.length}")
+        if self.height < 8 or self.width < 8:
+            raise ConfigError(f"synthetic: image size {self.height}x{self.width} is too small")
+        if not 0 <= self.min_disp < self.disparity_range[1]:
+            raise ConfigError(
+                f"synthetic: need 0 <= min_disp < max_disp, got {self.disparity_range}"
+            )
+        if self.max_shapes < 0:
+            raise ConfigError(f"synthetic: max_shapes must be >= 0, got {self.max_shapes}")
+        if self.max_shapes > 250:
+            raise ConfigError(f"synthetic: max_shapes must be <= 250, got {self.max_shapes}")
+        if not (0 <= self.weak and 0 <= self.repeat and self.weak + self.repeat <= 1):
+            raise ConfigError(
+                f"synthetic: weak={self.weak} and repeat={self.repeat} must be "
+                "probabilities summing to at most 1"
+            )
+
+    # Keys of `from_spec` -> field names.
+    _SPEC_KEYS = {
+        "seed": "seed",
+        "h": "height",
+        "w": "width",
+        "min_disp": "min_disp",
+        "max_disp": "max_disp",
+        "photometric": "photometric",
+        "shapes": "max_shapes",
+        "weak": "weak",
+        "repeat": "repeat",
+    }
+
+    @classmethod
+    def from_spec(cls, spec: str) -> SyntheticStereo:
+        """Parses `LENGTH[@key=value,...]`, e.g. `64@seed=123,h=154,w=280,max_disp=64`.
+
+        Keys: seed, h, w, min_disp, max_disp, photometric (0/1), shapes, weak, repeat.
+        """
+        head, _, tail = spec.strip().partition("@")
+        try:
+            kwargs: dict[str, Any] = {"length": int(head)} if head else {}
+        except ValueError as e:
+            raise ConfigError(f"synthetic spec '{spec}': length '{head}' is not an integer") from e
+        types = {f.name: f.type for f in dataclasses.fields(cls)}
+        for item in filter(None, (s.strip() for s in tail.split(","))):
+            key, eq, value = item.partition("=")
+            key = key.strip()
+            if not eq or key not in cls._SPEC_KEYS:
+                raise ConfigError(
+                    f"synthetic spec '{spec}': bad item '{item}' "
+                    f"(expected key=value with key in {', '.join(cls._SPEC_KEYS)})"
+                )
+            name = cls._SPEC_KEYS[key]
+            try:
+                kwargs[name] = _parse_field(types[name], value.strip())
+            except ValueError as e:
+                raise ConfigError(f"synthetic spec '{spec}': bad value for {key}: {e}") from e
+        return cls(**kwargs)
+
+    @property
+    def disparity_range(self) -> tuple[float, float]:
+        hi = self.width / 4 if self.max_disp is None else self.max_disp
+        return float(self.min_disp), float(hi)
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        index = int(index)
+        if not 0 <= index < self.length:
+            raise IndexError(f"synthetic index {index} out of range [0, {self.length})")
+        return self.render(index)
+
+    def render(self, index: int, max_disp: float | None = None) -> dict[str, Any]:
+        """Sample `index`; `max_disp` (if given) caps the disparity range of the
+        same scene (the layout and textures do not change)."""
+        lo, hi = self.disparity_range
+        if max_disp is not None:
+            hi = max(min(hi, float(max_disp)), lo + 1.0)
+        rng = np.random.default_rng([self.seed, index])
+        sample = _render_scene(rng, self.height, self.width, lo, hi, self)
+        sample["meta"] = {
+            "dataset": "synthetic",
+            "scene": f"{self.seed}/{index}",
+            "paths": {},
+        }
+        return sample
+
+
+def _parse_field(kind: Any, text: str) -> Any:
+    kind = str(kind)
+    if "bool" in kind:
+        if text.lower() in ("1", "true", "yes"):
+            return True
+        if text.lower() in ("0", "false", "no"):
+            return False
+        raise ValueError(f"'{text}' is not a boolean")
+    if "None" in kind and text.lower() == "none":
+        return None
+    if kind.startswith("int"):
+        return int(text)
+    return float(text)
+
+
+# ---------------------------------------------------------------------------
+# Texture bank: procedural scalar fields t(X, Y) in about [0, 1], generated once
+# per process from a fixed seed. A surface maps a field through a random
+# similarity transform (scale, rotation, offset) and a two-colour palette, so
+# textures vary per surface while a scene costs a few affine warps.
+
+_BANK_SIZE = 512
+_BANK_SEED = 0x5EED
+
+
+def _noise(rng: np.random.Generator, size: int, cell: float) -> np.ndarray:
+    """Smooth value noise with feature size `cell` px, roughly unit variance."""
+    cell = max(float(cell), _MIN_CELL)
+    n = int(size / cell) + 3
+    grid = rng.standard_normal((n, n), dtype=np.float32)
+    big = cv2.resize(grid, (round(n * cell),) * 2, interpolation=cv2.INTER_CUBIC)
+    return big[:size, :size]
+
+
+def _fractal(rng: np.random.Generator, size: int, cell: float, persistence: float) -> np.ndarray:
+    out = np.zeros((size, size), np.float32)
+    amp, total = 1.0, 0.0
+    while True:
+        out += amp * _noise(rng, size, cell)
+        total += amp * amp
+        if cell <= _MIN_CELL:
+            break
+        cell, amp = cell / 2, amp * persistence
+    return out / math.sqrt(total)
+
+
+def _grating(rng: np.random.Generator, size: int) -> np.ndarray:
+    """Stripes or a checkerboard with a period of 7-32 px, softly saturated."""
+    period = rng.uniform(7, 32)
+    theta = rng.uniform(0, np.pi)
+    v, u = np.mgrid[0:size, 0:size].astype(np.float32)
+    k = 2 * np.pi / period
+    wave = np.sin(k * (u * np.cos(theta) + v * np.sin(theta)) + rng.uniform(0, 2 * np.pi))
+    if rng.random() < 0.5:
+        wave *= np.sin(k * (-u * np.sin(theta) + v * np.cos(theta)))
+    return 0.5 + 0.5 * np.tanh(rng.uniform(0.8, 2.0) * wave) / np.tanh(2.0)
+
+
+@functools.cache
+def _texture_bank() -> dict[str, np.ndarray]:
+    """Fields by family: 'noise' (fractal), 'blobs' (soft two-tone patches),
+    'repeat' (gratings and checkers). Weak texture is any field shown with a
+    low-contrast palette."""
+    rng = np.random.default_rng(_BANK_SEED)
+    n = _BANK_SIZE
+    bank: dict[str, list[np.ndarray]] = {"noise": [], "blobs": [], "repeat": []}
+    for _ in range(12):
+        lum = _fractal(rng, n, rng.uniform(8, 64), rng.uniform(0.6, 0.9))
+        bank["noise"].append(0.5 + rng.uniform(0.2, 0.35) * lum)
+    for _ in range(8):
+        lum = _fractal(rng, n, rng.uniform(12, 64), rng.uniform(0.4, 0.7))
+        bank["blobs"].append(1 / (1 + np.exp(-rng.uniform(2, 6) * lum)))
+    for _ in range(10):
+        bank["repeat"].append(_grating(rng, n))
+    # Fine grain on every field, so that surfaces have some detail to match.
+    # Stored as uint8: warps and colour lookups are fastest in 8 bits.
+    out = {}
+    for kind, fields in bank.items():
+        grained = [f + rng.uniform(0.02, 0.08) * _noise(rng, n, _MIN_CELL) for f in fields]
+        out[kind] = np.rint(np.clip(np.stack(grained), 0, 1) * 255).astype(np.uint8)
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class _Surface:
+    """A planar textured layer. Coordinates (u, v) are left-image pixels."""
+
+    polygon: np.ndarray  # (n, 2) vertices (u, v)
+    plane: tuple[float, float, float]  # disparity d = a + b u + c v
+    field: np.ndarray  # (S, S) uint8 texture field t
+    tex_affine: np.ndarray  # (2, 3): field coords = tex_affine @ (u, v, 1)
+    palette: np.ndarray  # (256, 1, 3) uint8 lookup table t -> rgb
+
+
+def _pick_surface(
+    rng: np.random.Generator,
+    polygon: np.ndarray,
+    plane: tuple[float, float, float],
+    size: int,
+    cfg: SyntheticStereo,
+) -> _Surface:
+    bank = _texture_bank()
+    r = rng.random()
+    weak = r < cfg.weak
+    if weak or r >= cfg.weak + cfg.repeat:
+        kind = "noise" if rng.random() < _NOISE_SHARE else "blobs"
+    else:
+        kind = "repeat"
+    field = bank[kind][rng.integers(len(bank[kind]))]
+    # Texture features scale with the image, but are never finer than ~2 px.
+    s = min(2 ** rng.uniform(-1.3, 0.3) * 384 / size, 1.0)
+    theta = rng.uniform(0, 2 * np.pi)
+    rot = s * np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    offset = rng.uniform(0, _BANK_SIZE, size=(2, 1))
+    tex_affine = np.hstack([rot, offset]).astype(np.float64)
+    c1 = rng.uniform(0, 255, size=3)
+    if weak:  # a few grey levels of contrast
+        d = rng.standard_normal(3)
+        c2 = c1 + rng.uniform(2, 8) * d / np.linalg.norm(d)
+    else:
+        c2 = rng.uniform(0, 255, size=3)
+        if abs((c2 - c1) @ _LUMA) < 48:  # make the pattern visible in luma too
+            c2 = 255 - c1
+    t = np.arange(256)[:, None] / 255
+    palette = np.clip(c1 + t * (c2 - c1) + 0.5, 0, 255).astype(np.uint8)[:, None, :]
+    return _Surface(polygon, plane, field, tex_affine, palette)
+
+
+def _fit_plane(
+    rng: np.random.Generator,
+    box: tuple[float, float, float, float],
+    d_centre: float,
+    lo: float,
+    hi: float,
+    max_slope: float,
+) -> tuple[float, float, float]:
+    """A random plane with disparity `d_centre` at the centre of `box`
+    (u0, v0, u1, v1) that stays inside [lo, hi] over the box."""
+    b, c = rng.uniform(-max_slope, max_slope, size=2)
+    b = min(b, 0.3)  # keeps 1 - b > 0: the right-view mapping stays one-to-one
+    u0, v0, u1, v1 = box
+    spread = abs(b) * (u1 - u0) / 2 + abs(c) * (v1 - v0) / 2
+    room = min(d_centre - lo, hi - d_centre)
+    if spread > room:
+        shrink = room / max(spread, 1e-6)
+        b, c = b * shrink, c * shrink
+    cu, cv = (u0 + u1) / 2, (v0 + v1) / 2
+    return float(d_centre - b * cu - c * cv), float(b), float(c)
+
+
+def _shape(rng: np.random.Generator, radius: float) -> np.ndarray:
+    """Vertices (n, 2) of a random shape centred at the origin."""
+    kind = rng.choice(4, p=[0.3, 0.35, 0.2, 0.15])
+    if kind == 0:  # ellipse
+        t = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+        rx, ry = radius * rng.uniform(0.4, 1.0, size=2)
+        pts = np.stack([rx * np.cos(t), ry * np.sin(t)], -1)
+    elif kind == 1:  # star-shaped polygon (always simple)
+        n = int(rng.integers(3, 10))
+        t = np.sort(rng.uniform(0, 2 * np.pi, n))
+        r = radius * rng.uniform(0.4, 1.0, n)
+        pts = np.stack([r * np.cos(t), r * np.sin(t)], -1)
+    elif kind == 2:  # box
+        hx, hy = radius * rng.uniform(0.3, 1.0, size=2)
+        pts = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+    else:  # thin bar (poles, wires)
+        hx, hy = radius * rng.uniform(1.0, 2.5), rng.uniform(1.5, 8)
+        pts = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+    angle = rng.uniform(0, np.pi)
+    rot = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    return pts @ rot.T
+
+
+def _make_surfaces(
+    rng: np.random.Generator, h: int, w: int, lo: float, hi: float, cfg: SyntheticStereo
+) -> list[_Surface]:
+    # Surfaces span left-image columns up to w + max disparity, so that every
+    # right-view pixel sees some surface.
+    cw = w + math.ceil(hi) + 2
+    span = hi - lo
+    size = min(h, w)
+
+    def norm(t: float) -> float:
+        return lo + t * span
+
+    def rect(u0, v0, u1, v1):
+        return np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]], np.float64)
+
+    # Background: far, nearly fronto-parallel, covers everything.
+    box = (-1.0, -1.0, cw + 1.0, h + 1.0)
+    plane = _fit_plane(rng, box, norm(rng.uniform(0.0, 0.25)), lo, norm(0.4), 0.1 * span / size)
+    surfaces = [_pick_surface(rng, rect(*box), plane, size, cfg)]
+
+    # Ground plane: disparity grows towards the bottom of the image.
+    if rng.random() < 0.4:
+        v_h = h * rng.uniform(0.35, 0.75)
+        d_top = surfaces[0].plane[0] + norm(rng.uniform(0.0, 0.1)) - lo + surfaces[0].plane[2] * v_h
+        d_bottom = norm(rng.uniform(0.4, 0.95))
+        c = (d_bottom - d_top) / max(h - v_h, 1)
+        b = rng.uniform(-0.05, 0.05) * span / w
+        plane = (float(d_top - c * v_h - b * cw / 2), float(b), float(c))
+        surfaces.append(_pick_surface(rng, rect(-1.0, v_h, cw + 1.0, h + 1.0), plane, size, cfg))
+
+    # Foreground shapes at random depths, biased towards the camera.
+    n_shapes = int(rng.integers(cfg.max_shapes // 3, cfg.max_shapes + 1))
+    for _ in range(n_shapes):
+        radius = size * rng.uniform(0.06, 0.4)
+        pts = _shape(rng, radius) + (rng.uniform(-0.05, 1.05) * cw, rng.uniform(-0.05, 1.05) * h)
+        box = (*pts.min(0), *pts.max(0))
+        plane = _fit_plane(rng, box, norm(rng.uniform(0.05, 1.0) ** 0.7), lo, hi, 0.6 * span / size)
+        surfaces.append(_pick_surface(rng, pts, plane, size, cfg))
+    return surfaces
+
+
+# ---------------------------------------------------------------------------
+# Rendering. Everything a view needs from a surface is affine in the view's
+# pixel coordinates (x, y): the left-image coordinate u, the disparity, the
+# texture coordinates. So each surface costs one polygon fill
+# and one affine warp per view.
+
+_SUBPIXEL = 4  # fractional bits of polygon vertices for cv2.fillPoly
+
+
+def _view_plane(plane: tuple[float, float, float], view: str) -> np.ndarray:
+    """Disparity as an affine function (alpha, beta, gamma) of view pixels (x, y).
+
+    Right view: u - d(u, v) = x  =>  u = (x + a + c y) / (1 - b), and
+    d = u - x = (a + b x + c y) / (1 - b).
+    """
+    a, b, c = plane
+    p = np.array([a, b, c], np.float64)
+    return p if view == "left" else p / (1 - b)
+
+
+def _draw(
+    surface: _Surface,
+    view: str,
+    image: np.ndarray,
+    zbuf: np.ndarray,
+    ids: np.ndarray,
+    index: int,
+) -> None:
+    h, w = zbuf.shape
+    alpha, beta, gamma = _view_plane(surface.plane, view)
+    pts = surface.polygon
+    if view == "right":  # x = u - d(u, v)
+        a, b, c = surface.plane
+        pts = np.stack([pts[:, 0] * (1 - b) - a - c * pts[:, 1], pts[:, 1]], 1)
+    x0, y0 = np.maximum(np.floor(pts.min(0)).astype(int), 0)
+    x1, y1 = np.minimum(np.ceil(pts.max(0)).astype(int) + 1, (w, h))
+    if x1 <= x0 or y1 <= y0:
+        return
+    rh, rw = y1 - y0, x1 - x0
+    mask = np.zeros((rh, rw), np.uint8)
+    shifted = np.round((pts - (x0, y0)) * (1 << _SUBPIXEL)).astype(np.int32)
+    cv2.fillPoly(mask, [shifted], 1, lineType=cv2.LINE_8, shift=_SUBPIXEL)
+
+    xs = np.arange(x0, x1, dtype=np.float32)
+    ys = np.arange(y0, y1, dtype=np.float32)
+    disp = np.float32(alpha) + np.float32(gamma) * ys[:, None] + np.float32(beta) * xs[None]
+    region = (slice(y0, y1), slice(x0, x1))
+    # OpenCV's masked compare/copy are many times faster than numpy's `where=`.
+    win = cv2.bitwise_and(cv2.compare(disp, zbuf[region], cv2.CMP_GT), mask)
+
+    # Region pixel (j, i) -> view pixel (x0 + j, y0 + i) -> left coords (u, v).
+    if view == "left":
+        to_left = np.array([[1, 0, x0], [0, 1, y0]], np.float64)
+    else:
+        to_left = np.array([[1 + beta, gamma, alpha + x0 * (1 + beta) + y0 * gamma], [0, 1, y0]])
+    tex_map = surface.tex_affine[:, :2] @ to_left
+    tex_map[:, 2] += surface.tex_affine[:, 2]
+    t = cv2.warpAffine(
+        surface.field,
+        tex_map,
+        (rw, rh),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REFLECT_101,
+    )
+    colour = cv2.LUT(cv2.merge([t, t, t]), surface.palette)
+
+    cv2.copyTo(disp, win, zbuf[region])
+    cv2.copyTo(colour, win, image[region])
+    cv2.copyTo(np.full((rh, rw), index, np.uint8), win, ids[region])
+
+
+def _illuminate(
+    image: np.ndarray, u: np.ndarray, v: np.ndarray, light: tuple[float, float, float]
+) -> np.ndarray:
+    """Smooth lighting as a function of the surface point (u, v), the same in both
+    views: brightness = 1 + gu (u / W - 1/2) + gv (v / H - 1/2)."""
+    h, w = image.shape[:2]
+    gu, gv, g0 = light
+    gain = (np.float32(g0 + gu * (-0.5)) + np.float32(gu / w) * u) + np.float32(gv) * (
+        v / np.float32(h) - np.float32(0.5)
+    )
+    return cv2.multiply(image, cv2.merge([gain, gain, gain]), dtype=cv2.CV_8U)
+
+
+def _photometric(rng: np.random.Generator, image: np.ndarray, strength: float) -> np.ndarray:
+    """Per-channel gain, bias and gamma (one lookup table), sometimes blur, sensor noise."""
+    gain = rng.uniform(1 - 0.12 * strength, 1 + 0.12 * strength, size=3)
+    bias = rng.uniform(-8 * strength, 8 * strength, size=3)
+    gamma = rng.uniform(1 - 0.12 * strength, 1 + 0.12 * strength)
+    x = np.arange(256, dtype=np.float64)[:, None] / 255
+    lut = np.clip(255 * x**gamma * gain + bias + 0.5, 0, 255).astype(np.uint8)
+    out = cv2.LUT(image, lut[:, None, :])
+    if rng.random() < 0.2 * strength:
+        out = cv2.GaussianBlur(out, (0, 0), rng.uniform(0.4, 0.9))
+    sigma = rng.uniform(0, 2.5 * strength)
+    if sigma > 0.1:
+        # Uniform noise from raw bytes (much cheaper than normal draws):
+        # (byte - 127.5) * k has standard deviation 73.6 k.
+        noise = np.frombuffer(rng.bytes(out.size), np.uint8).reshape(out.shape)
+        k = sigma / 73.6
+        out = cv2.addWeighted(out, 1.0, noise, k, -127.5 * k)
+    return out
+
+
+def _render_scene(
+    rng: np.random.Generator, h: int, w: int, lo: float, hi: float, cfg: SyntheticStereo
+) -> dict[str, Any]:
+    surfaces = _make_surfaces(rng, h, w, lo, hi, cfg)
+    views = {}
+    for view in ("left", "right"):
+        image = np.zeros((h, w, 3), np.uint8)
+        zbuf = np.full((h, w), -np.inf, np.float32)
+        ids = np.full((h, w), 255, np.uint8)
+        for i, surface in enumerate(surfaces):
+            _draw(surface, view, image, zbuf, ids, i)
+        views[view] = (image, zbuf, ids)
+    left, disp, idl = views["left"]
+    right, disp_right, idr = views["right"]
+    light = (*rng.uniform(-0.4, 0.4, size=2), 1.0)
+    x = np.arange(w, dtype=np.float32)[None]
+    y = np.arange(h, dtype=np.float32)[:, None]
+    left = _illuminate(left, x, y, light)
+    right = _illuminate(right, x + disp_right, y, light)  # right pixel x shows u = x + d_r
+
+    # Non-occluded: the same surface wins at x - d in the right view; both
+    # right pixels around x - d must agree (what a bilinear lookup touches).
+    xr = np.arange(w, dtype=np.float32)[None] - disp
+    x0 = np.floor(xr).astype(np.int64)
+    inside = (x0 >= 0) & (xr <= w - 1)
+    x0c = np.clip(x0, 0, w - 1)
+    x1c = np.clip(x0 + 1, 0, w - 1)
+    nocc = (
+        inside & (np.take_along_axis(idr, x0c, 1) == idl) & (np.take_along_axis(idr, x1c, 1) == idl)
+    )
+
+    if cfg.photometric:
+        strength = rng.uniform(0.3, 1.0)
+        left = _photometric(rng, left, strength)
+        right = _photometric(rng, right, strength)
+
+    f = float(w)  # nominal focal length (about 53 degrees horizontal field of view)
+    return {
+        "left": left,
+        "right": right,
+        "disparity": disp,
+        "valid": np.ones((h, w), bool),
+        "nocc": nocc,
+        # Right-view disparity (for view-swapping flips); other sources lack it.
+        "disparity_right": disp_right,
+        "calib": {
+            "fx": f,
+            "fy": f,
+            "cx": (w - 1) / 2,
+            "cy": (h - 1) / 2,
+            "baseline": 0.1,
+            "doffs": 0.0,
+        },
+    }
