@@ -120,8 +120,9 @@ def dummy_inputs(
 def init_params(config: ConfigDict, rng: jax.Array, model: NBS | None = None) -> dict:
     """Initial parameters (unboxed, fp32) at the config's resolution."""
     model = model or build_model(config)
-    variables = model.init(rng, *dummy_inputs(config))
-    return nn.unbox(variables["params"])
+    # Jitted: eager init compiles one small program per initializer and shape.
+    init = jax.jit(lambda r: nn.unbox(model.init(r, *dummy_inputs(config))["params"]))
+    return init(rng)
 
 
 def abstract_params(config: ConfigDict, model: NBS | None = None):

@@ -11,13 +11,23 @@ from nbs_jax.vit import default_decoder_layers, global_layers
 
 
 def tiny_config(*overrides):
-    return load_config("nbs_tiny", ["model.size=test", "resolution=(56, 84)", *overrides])
+    return load_config(
+        "nbs_tiny",
+        ["model.size=test", "resolution=(56, 84)", "model.layerscale_init=1.0", *overrides],
+    )
 
 
 @pytest.fixture(scope="module")
 def tiny():
     config = tiny_config()
     return config, build_model(config), init_params(config, jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def params(tiny):
+    # Attention schedules, attention kernels, dtypes and remat change no
+    # parameter, so every variant below reuses one initialisation.
+    return tiny[2]
 
 
 def images(shape, seed=0):
@@ -39,14 +49,14 @@ def test_highres_config_has_296_grid():
 def test_shapes_and_range_at_several_resolutions(tiny, hw):
     config, model, params = tiny
     left, right = images((2, *hw, 3))
-    disp = model.apply({"params": params}, left, right)
+    disp = jax.jit(model.apply)({"params": params}, left, right)
     assert disp.shape == (2, *hw) and disp.dtype == jnp.float32
     assert bool(jnp.all(disp >= 0)) and bool(jnp.all(disp <= hw[1]))
 
 
 def test_initial_disparity_is_small(tiny):
     config, model, params = tiny
-    disp = model.apply({"params": params}, *images((1, 56, 84, 3)))
+    disp = jax.jit(model.apply)({"params": params}, *images((1, 56, 84, 3)))
     expected = config.model.decoder.init_disparity * 84
     np.testing.assert_allclose(np.asarray(disp), expected, rtol=0.2)
 
@@ -55,91 +65,98 @@ def test_initial_disparity_is_small(tiny):
 def test_non_multiple_of_patch_size_is_rejected(tiny, hw):
     config, model, params = tiny
     with pytest.raises(InputError, match="patch"):
-        model.apply({"params": params}, *images((1, *hw, 3)))
+        jax.jit(model.apply)({"params": params}, *images((1, *hw, 3)))
 
 
 def test_mismatched_views_are_rejected(tiny):
     config, model, params = tiny
     with pytest.raises(InputError, match="differ"):
-        model.apply({"params": params}, jnp.zeros((1, 56, 84, 3)), jnp.zeros((1, 56, 70, 3)))
+        jax.jit(model.apply)(
+            {"params": params}, jnp.zeros((1, 56, 84, 3)), jnp.zeros((1, 56, 70, 3))
+        )
 
 
-def _grad_wrt_right(config):
+def _grad_wrt_right(config, params):
     model = build_model(config)
-    params = init_params(config, jax.random.key(0))
     left, right = images((1, 56, 84, 3), seed=3)
-    return jax.grad(lambda r: model.apply({"params": params}, left, r).sum())(right)
+    return jax.grad(lambda r: jax.jit(model.apply)({"params": params}, left, r).sum())(right)
 
 
-def test_local_layers_leak_nothing_across_views():
-    # LayerScale at 1 so that every path carries signal.
-    grad = _grad_wrt_right(
-        tiny_config("model.attention_schedule=all_local", "model.layerscale_init=1.0")
-    )
+def test_local_layers_leak_nothing_across_views(params):
+    grad = _grad_wrt_right(tiny_config("model.attention_schedule=all_local"), params)
     assert float(jnp.abs(grad).max()) == 0.0
 
 
-def test_global_layers_read_the_right_view():
-    grad = _grad_wrt_right(tiny_config("model.layerscale_init=1.0"))
+def test_global_layers_read_the_right_view(params):
+    grad = _grad_wrt_right(tiny_config(), params)
     assert float(jnp.abs(grad).max()) > 0.0
 
 
-def _slot_tokens(config, a, b):
+def _slot_tokens(config, params, a, b):
     """Tokens of image `a` when it sits in slot 0, and when it sits in slot 1."""
-    model = build_model(config)
-    params = init_params(config, jax.random.key(0))
-    enc = model.encoder
-    run = lambda x: enc.apply({"params": params["encoder"]}, x, (enc.depth - 1,))[0]
+    enc = build_model(config).encoder
+    run = jax.jit(lambda x: enc.apply({"params": params["encoder"]}, x, (enc.depth - 1,))[0])
     first = run(jnp.stack([a, b], axis=1))[:, 0]
     second = run(jnp.stack([b, a], axis=1))[:, 1]
     return first, second
 
 
-def test_view_embedding_breaks_symmetry():
+def test_view_embedding_breaks_symmetry(params):
     a, b = images((1, 56, 84, 3), seed=5)
-    overrides = ("model.attention_schedule=all_global", "model.layerscale_init=1.0")
+    schedule = "model.attention_schedule=all_global"
     # Without a view embedding, global attention is permutation-equivariant:
     # a token cannot tell which image it came from.
-    first, second = _slot_tokens(tiny_config(*overrides, "model.view_embedding=False"), a, b)
+    no_view = {
+        **params,
+        "encoder": {k: v for k, v in params["encoder"].items() if k != "view_embed"},
+    }
+    config = tiny_config(schedule, "model.view_embedding=False")
+    first, second = _slot_tokens(config, no_view, a, b)
     np.testing.assert_allclose(first, second, atol=1e-5)
-    first, second = _slot_tokens(tiny_config(*overrides), a, b)
+    first, second = _slot_tokens(tiny_config(schedule), params, a, b)
     assert float(jnp.abs(first - second).max()) > 1e-3
 
 
 def test_mono_mode_runs_with_a_zero_right_image(tiny):
     config, model, params = tiny
     left, _ = images((1, 56, 84, 3))
-    disp = model.apply({"params": params}, left, jnp.zeros_like(left))
+    disp = jax.jit(model.apply)({"params": params}, left, jnp.zeros_like(left))
     assert bool(jnp.all(jnp.isfinite(disp)))
 
 
-def test_bf16_forward_is_close_to_fp32():
-    config = tiny_config("model.layerscale_init=1.0")
-    params = init_params(config, jax.random.key(0))
+def test_bf16_forward_is_close_to_fp32(tiny):
+    config, model, params = tiny
     left, right = images((1, 56, 84, 3))
-    fp32 = build_model(config).apply({"params": params}, left, right)
-    bf16 = build_model(config, dtype=jnp.bfloat16).apply({"params": params}, left, right)
+    fp32 = jax.jit(model.apply)({"params": params}, left, right)
+    bf16 = jax.jit(build_model(config, dtype=jnp.bfloat16).apply)({"params": params}, left, right)
     assert bf16.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(bf16), np.asarray(fp32), rtol=0.05, atol=0.05)
 
 
-def test_blocked_attention_model_equals_xla_model():
-    config = tiny_config("model.layerscale_init=1.0", "model.attention_block_size=16")
-    params = init_params(config, jax.random.key(0))
+def test_blocked_attention_model_equals_xla_model(tiny):
+    config, model, params = tiny
     left, right = images((1, 56, 84, 3))
-    xla = build_model(config).apply({"params": params}, left, right)
-    blocked = build_model(config, attention="blocked").apply({"params": params}, left, right)
-    np.testing.assert_allclose(np.asarray(blocked), np.asarray(xla), rtol=1e-5, atol=1e-5)
+    xla = jax.jit(model.apply)({"params": params}, left, right)
+    blocked = build_model(config, attention="blocked", block_size=16)
+    np.testing.assert_allclose(
+        np.asarray(jax.jit(blocked.apply)({"params": params}, left, right)),
+        np.asarray(xla),
+        rtol=1e-5,
+        atol=1e-5,
+    )
 
 
-def test_remat_gives_the_same_gradients():
-    config = tiny_config("model.layerscale_init=1.0")
-    params = init_params(config, jax.random.key(0))
-    left, right = images((1, 56, 84, 3))
-    loss = lambda m: jax.grad(lambda p: m.apply({"params": p}, left, right).mean())(params)
-    g1 = loss(build_model(config))
-    g2 = loss(build_model(config, remat=True))
-    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
+def test_remat_gives_the_same_gradients(tiny):
+    config, model, params = tiny
+    left, right = images((1, 28, 42, 3))
+    grads = lambda m: jax.jit(jax.grad(lambda p: m.apply({"params": p}, left, right).mean()))(
+        params
+    )
+    for a, b in zip(
+        jax.tree.leaves(grads(model)),
+        jax.tree.leaves(grads(build_model(config, remat=True))),
+        strict=True,
+    ):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
 
 
