@@ -1,0 +1,106 @@
+"""`nbs export`: the jitted forward pass as a serialized `jax.export` module.
+
+The module is StableHLO for one fixed (batch, height, width), lowered for the
+requested platforms (by default CPU and CUDA, so a bundle written on a laptop
+runs on a GPU server). Weights are either folded in as constants (one
+self-contained file) or passed as arguments and stored next to it as .npz
+(small module; the same export serves any checkpoint of the architecture).
+`nbs_jax.inference.exported` reads the bundle back with only jax and numpy.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax import export as jax_export
+
+from nbs_jax.config import ConfigDict, config_to_dict, model_only_config, parse_resolution
+from nbs_jax.errors import ConfigError
+from nbs_jax.inference import exported as bundle
+from nbs_jax.inference.predictor import check_resolution, model_forward
+
+WEIGHT_MODES = ("embedded", "separate")
+PLATFORMS = ("cpu", "cuda", "rocm", "tpu")
+DEFAULT_PLATFORMS = ("cpu", "cuda")
+
+
+def export_forward(
+    config: ConfigDict,
+    params: Any,
+    *,
+    batch: int,
+    resolution: tuple[int, int],
+    dtype: str | None = None,
+    attention: str | None = None,
+    weights: str = "embedded",
+    platforms: Sequence[str] = DEFAULT_PLATFORMS,
+) -> jax_export.Exported:
+    """Lowers `(left, right) -> disparity` (or `(params, left, right)` for
+    separate weights) for float32 (batch, H, W, 3) inputs."""
+    if weights not in WEIGHT_MODES:
+        raise ConfigError(f"--weights must be one of {WEIGHT_MODES}, got {weights!r}")
+    if batch < 1:
+        raise ConfigError(f"--batch must be at least 1, got {batch}")
+    attention = attention or config.model.attention
+    platforms = tuple(p.lower() for p in platforms)
+    if unknown := sorted(set(platforms) - set(PLATFORMS)):
+        raise ConfigError(f"unknown platform(s) {unknown}; choose from {PLATFORMS}")
+    if attention == "cudnn" and set(platforms) - {"cuda"}:
+        raise ConfigError(f"attention 'cudnn' lowers only for cuda, not for {platforms}")
+    h, w = check_resolution(resolution, config.model.patch_size)
+    forward = model_forward(config, dtype=dtype, attention=attention)
+    image = jax.ShapeDtypeStruct((batch, h, w, 3), jnp.float32)
+    if weights == "embedded":
+        params = jax.tree.map(jnp.asarray, params)
+        fn, args = jax.jit(functools.partial(forward, params)), (image, image)
+    else:
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params)
+        fn, args = jax.jit(forward), (abstract, image, image)
+    return jax_export.export(fn, platforms=platforms)(*args)
+
+
+def export_checkpoint(
+    checkpoint: str | Path,
+    output: str | Path,
+    *,
+    batch: int = 1,
+    resolution: str | tuple[int, int] | None = None,
+    dtype: str | None = None,
+    attention: str | None = None,
+    weights: str = "embedded",
+    platforms: Sequence[str] = DEFAULT_PLATFORMS,
+) -> list[Path]:
+    """Exports a checkpoint's forward pass to `output`; returns the files written."""
+    from nbs_jax.checkpoint import load_checkpoint
+
+    config, params = load_checkpoint(checkpoint)
+    h, w = parse_resolution(resolution) if resolution is not None else tuple(config.resolution)
+    exported = export_forward(
+        config,
+        params,
+        batch=batch,
+        resolution=(h, w),
+        dtype=dtype,
+        attention=attention,
+        weights=weights,
+        platforms=platforms,
+    )
+    meta = {
+        "batch": batch,
+        "height": h,
+        "width": w,
+        "dtype": dtype or config.model.dtype,
+        "attention": attention or config.model.attention,
+        "platforms": list(exported.platforms),
+        "checkpoint": str(Path(checkpoint).resolve()),
+        "config": config_to_dict(model_only_config(config)),
+        "jax_version": jax.__version__,
+        "inputs": "left, right: float32 (batch, height, width, 3) RGB in [0, 1]",
+        "output": "disparity: float32 (batch, height, width), pixels of the left view",
+    }
+    return bundle.write_bundle(output, exported, meta, params if weights == "separate" else None)

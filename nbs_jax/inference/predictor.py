@@ -1,0 +1,350 @@
+"""Batched inference at a fixed native resolution.
+
+NBS runs at the resolution it was trained at, so every pair is brought to it
+(resized, or padded) by `nbs_jax.data.sizing`, and the disparity is mapped
+back to the input's size and pixel units. Pairs are stacked into batches of a
+fixed size (the last one zero-padded), so one compiled executable serves every
+call; executables are cached by input shape. The host prepares the next batch
+while the device runs the current one.
+
+    predictor = Predictor.from_checkpoint("runs/nbs", dtype="bf16")
+    result = predictor("im0.png", "im1.png", calib="calib.txt")
+    result.disparity, result.valid, result.depth, result.colored
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nbs_jax.config import ConfigDict, parse_resolution
+from nbs_jax.data import io, sizing
+from nbs_jax.errors import ConfigError, InputError
+from nbs_jax.metrics import disparity_to_depth
+
+ApplyFn = Callable[[Any, jax.Array, jax.Array], jax.Array]
+ImageLike = np.ndarray | str | Path
+CalibLike = Mapping[str, float] | str | Path | None
+
+RESIZE_MODES = sizing.MODES  # "resize", "pad" (centre pad/crop), "fit" (letterbox)
+COLOR_PERCENTILES = (2.0, 98.0)
+
+
+@dataclasses.dataclass
+class Prediction:
+    """One pair's result at the input's original size."""
+
+    disparity: np.ndarray  # (H, W) float32, pixels of the left view
+    valid: np.ndarray  # (H, W) bool: finite and positive (pad-mode crops are not)
+    colored: np.ndarray  # (H, W, 3) uint8 RGB, turbo over the robust disparity range
+    depth: np.ndarray | None = None  # (H, W) float32 in the baseline's unit, inf where invalid
+    calib: dict[str, float] | None = None
+
+
+# --------------------------------------------------------------------------- model
+
+
+def check_resolution(resolution: Sequence[int] | str, patch_size: int) -> tuple[int, int]:
+    h, w = parse_resolution(resolution)
+    if h % patch_size or w % patch_size:
+        raise ConfigError(f"resolution {h}x{w} is not a multiple of the patch size {patch_size}")
+    return h, w
+
+
+def model_forward(
+    config: ConfigDict, dtype: str | None = None, attention: str | None = None
+) -> ApplyFn:
+    """`(params, left, right) -> disparity` for float (B, H, W, 3) images in [0, 1],
+    with the compute dtype and attention kernel overridden for inference."""
+    from nbs_jax.model import build_model, parse_dtype
+
+    overrides: dict[str, Any] = {}
+    if dtype is not None:
+        overrides["dtype"] = parse_dtype(dtype)
+    if attention is not None:
+        overrides["attention"] = attention
+    model = build_model(config, **overrides)
+    if model.encoder.attention == "cudnn" and model.encoder.dtype == jnp.float32:
+        raise ConfigError("attention 'cudnn' (FlashAttention) needs --dtype bf16 or fp16")
+
+    def forward(params, left, right):
+        return model.apply({"params": params}, left, right).astype(jnp.float32)
+
+    return forward
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def as_rgb_float(image: np.ndarray, name: str) -> np.ndarray:
+    """Any (H, W), (H, W, 1|3|4) array -> (H, W, 3) float32 RGB in [0, 1].
+
+    Integers are scaled by their dtype's maximum; floats are taken as [0, 1]
+    unless they exceed 1, in which case they are read as [0, 255]. Gray is
+    repeated to three channels and alpha is dropped.
+    """
+    x = np.asarray(image)
+    if x.ndim == 3 and x.shape[-1] == 1:
+        x = x[..., 0]
+    if x.ndim == 2:
+        x = np.repeat(x[..., None], 3, axis=-1)
+    if x.ndim != 3 or x.shape[-1] not in (3, 4):
+        raise InputError(f"{name}: expected an (H, W), (H, W, 3) or (H, W, 4) image, got {x.shape}")
+    x = x[..., :3]
+    if x.dtype == np.bool_:
+        return x.astype(np.float32)
+    if np.issubdtype(x.dtype, np.integer):
+        return x.astype(np.float32) / np.float32(np.iinfo(x.dtype).max)
+    if not np.issubdtype(x.dtype, np.floating):
+        raise InputError(f"{name}: unsupported image dtype {x.dtype}")
+    x = x.astype(np.float32)
+    if not np.isfinite(x).all():
+        raise InputError(f"{name}: image holds NaN or inf")
+    return x / 255.0 if x.max() > 1.0 else x
+
+
+def load_image(image: ImageLike, name: str) -> tuple[np.ndarray, str]:
+    """A path or an array -> ((H, W, 3) float32 in [0, 1], a name for messages)."""
+    if isinstance(image, (str, Path)):
+        path = Path(image)
+        if not path.is_file():
+            raise InputError(f"image file not found: {path}")
+        return io.read_image(path).astype(np.float32) / 255.0, str(path)
+    return as_rgb_float(image, name), name
+
+
+def load_calib(calib: CalibLike) -> dict[str, float] | None:
+    """A calib dict (at least fx and baseline), a Middlebury/ETH3D calib.txt or an
+    XYZ-IBD calib.json -> the sample calib dict."""
+    if calib is None:
+        return None
+    if isinstance(calib, (str, Path)):
+        path = Path(calib)
+        if not path.is_file():
+            raise InputError(f"calibration file not found: {path}")
+        return io.read_calib_json(path) if path.suffix.lower() == ".json" else io.read_calib(path)
+    missing = [k for k in ("fx", "baseline") if k not in calib]
+    if missing:
+        raise InputError(f"calibration needs {' and '.join(missing)}, got keys {sorted(calib)}")
+    return {k: float(v) for k, v in calib.items()}
+
+
+def _batched(items: Iterable[Any], n: int) -> Iterator[list[Any]]:
+    """itertools.batched, which needs Python 3.12."""
+    it = iter(items)
+    while chunk := list(itertools.islice(it, n)):
+        yield chunk
+
+
+def _is_batch(x: Any) -> bool:
+    if isinstance(x, (list, tuple)):
+        return True
+    return isinstance(x, np.ndarray) and x.ndim == 4
+
+
+def colorize(
+    disparity: np.ndarray, valid: np.ndarray, percentiles: tuple[float, float] = COLOR_PERCENTILES
+) -> np.ndarray:
+    """Turbo colour map over the [2, 98] percentile range of the valid disparities
+    (near is red); invalid pixels are black. (H, W, 3) uint8 RGB."""
+    values = disparity[valid]
+    lo, hi = np.percentile(values, percentiles) if values.size else (0.0, 1.0)
+    scaled = (disparity - lo) / max(hi - lo, 1e-6)
+    gray = np.round(np.clip(np.nan_to_num(scaled), 0.0, 1.0) * 255.0).astype(np.uint8)
+    rgb = cv2.cvtColor(cv2.applyColorMap(gray, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
+    rgb[~valid] = 0
+    return rgb
+
+
+# --------------------------------------------------------------------------- predictor
+
+
+@dataclasses.dataclass
+class _Pair:
+    left: np.ndarray  # native size, float32
+    right: np.ndarray
+    plan: sizing.SizePlan  # how the original maps onto the native canvas
+    calib: dict[str, float] | None
+
+
+class Predictor:
+    """Runs a disparity function over pairs at a fixed native resolution.
+
+    `apply_fn(params, left, right)` maps float32 (B, H, W, 3) images in [0, 1]
+    at `resolution` to (B, H, W) disparity in pixels; `from_checkpoint` builds
+    it from a trained model, tests pass an oracle.
+    """
+
+    def __init__(
+        self,
+        apply_fn: ApplyFn,
+        params: Any,
+        *,
+        resolution: Sequence[int],
+        patch_size: int,
+        batch_size: int = 1,
+        resize_mode: str = "resize",
+        config: ConfigDict | None = None,
+    ):
+        if resize_mode not in RESIZE_MODES:
+            raise ConfigError(f"resize_mode must be one of {RESIZE_MODES}, got {resize_mode!r}")
+        if batch_size < 1:
+            raise ConfigError(f"batch_size must be at least 1, got {batch_size}")
+        self.resolution = check_resolution(resolution, patch_size)
+        self.patch_size = patch_size
+        self.batch_size = batch_size
+        self.resize_mode = resize_mode
+        self.config = config
+        self.params = jax.device_put(params)
+        self._jitted = jax.jit(apply_fn)
+        self._compiled: dict[tuple[int, ...], Any] = {}
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | Path,
+        resolution: Sequence[int] | str | None = None,
+        dtype: str | None = None,
+        attention: str | None = None,
+        batch_size: int = 1,
+        resize_mode: str = "resize",
+        config: ConfigDict | None = None,
+    ) -> Predictor:
+        """A predictor for a checkpoint (workdir, checkpoint root or step directory).
+
+        `resolution` defaults to the config's native one; `dtype` ("fp32", "bf16",
+        "fp16") and `attention` ("xla", "blocked", "cudnn") to the config's.
+        A given `config` must match the checkpoint's parameters.
+        """
+        from nbs_jax.checkpoint import load_checkpoint
+
+        config, params = load_checkpoint(path, config)
+        if (attention or config.model.attention) == "cudnn" and jax.default_backend() != "gpu":
+            raise ConfigError(f"attention 'cudnn' needs a GPU; jax runs on {jax.default_backend()}")
+        return cls(
+            model_forward(config, dtype=dtype, attention=attention),
+            params,
+            resolution=resolution or tuple(config.resolution),
+            patch_size=config.model.patch_size,
+            batch_size=batch_size,
+            resize_mode=resize_mode,
+            config=config,
+        )
+
+    # ------------------------------------------------------------------ compiled forward
+
+    def compiled(self, shape: tuple[int, int, int, int]) -> Any:
+        """The executable for float32 inputs of `shape`, compiled once per shape."""
+        if shape not in self._compiled:
+            spec = jax.ShapeDtypeStruct(shape, jnp.float32)
+            self._compiled[shape] = self._jitted.lower(self.params, spec, spec).compile()
+        return self._compiled[shape]
+
+    def forward(self, left: np.ndarray, right: np.ndarray) -> jax.Array:
+        """(N <= batch_size, h, w, 3) native-size pairs -> (batch_size, h, w) disparity
+        on device, dispatched asynchronously; rows past N are padding."""
+        pad = self.batch_size - len(left)
+        widths = [(0, pad)] + [(0, 0)] * 3
+        left, right = np.pad(left, widths), np.pad(right, widths)
+        return self.compiled(left.shape)(self.params, left, right)
+
+    # ------------------------------------------------------------------ sizing
+
+    def _prepare(self, left, right, calib, index: int, mono: bool) -> _Pair:
+        left, left_name = load_image(left, f"left image #{index}")
+        if mono:
+            right, right_name = np.zeros_like(left), left_name
+        else:
+            if right is None:
+                raise InputError(f"{left_name}: no right image given (pass mono=True for none)")
+            right, right_name = load_image(right, f"right image #{index}")
+        if left.shape != right.shape:
+            raise InputError(
+                f"left and right images differ in size: {left_name} is {left.shape[1]}x"
+                f"{left.shape[0]}, {right_name} is {right.shape[1]}x{right.shape[0]}"
+            )
+        h, w = left.shape[:2]
+        p = self.patch_size
+        if h < p or w < p:
+            raise InputError(f"{left_name}: image {w}x{h} is smaller than one {p}x{p} patch")
+        plan = sizing.fit_to(left.shape, self.resolution, self.resize_mode)
+        return _Pair(sizing.apply(plan, left), sizing.apply(plan, right), plan, calib)
+
+    def _finish(self, native_disparity: np.ndarray, pair: _Pair) -> Prediction:
+        disparity = sizing.undo_disparity(pair.plan, native_disparity)
+        valid = np.isfinite(disparity) & (disparity > 0)
+        depth = None
+        if pair.calib is not None:
+            c = pair.calib
+            depth = disparity_to_depth(disparity, c["fx"], c["baseline"], c.get("doffs", 0.0))
+            depth = np.where(valid, depth, np.inf).astype(np.float32)
+        return Prediction(disparity, valid, colorize(disparity, valid), depth, pair.calib)
+
+    # ------------------------------------------------------------------ public
+
+    def __call__(
+        self,
+        left: ImageLike | Sequence[ImageLike],
+        right: ImageLike | Sequence[ImageLike] | None = None,
+        *,
+        mono: bool = False,
+        calib: CalibLike | Sequence[CalibLike] = None,
+    ) -> Prediction | list[Prediction]:
+        """Disparity for one pair (arrays or paths) or a batch (lists, or (N, H, W, C)
+        arrays). Returns one `Prediction` or a list. `mono=True` ignores `right`
+        and feeds a zero right image. `calib` (a dict with fx and baseline, or a
+        calib file; one for all pairs or one per pair) adds depth."""
+        batched = _is_batch(left)
+        lefts = list(left) if batched else [left]
+        if mono or right is None:
+            rights = [None] * len(lefts)
+        else:
+            rights = list(right) if batched else [right]
+        if len(rights) != len(lefts):
+            raise InputError(f"{len(lefts)} left images but {len(rights)} right images")
+        if isinstance(calib, (list, tuple)):
+            if len(calib) != len(lefts):
+                raise InputError(f"{len(lefts)} pairs but {len(calib)} calibrations")
+            calibs = list(calib)
+        else:
+            calibs = [load_calib(calib)] * len(lefts)  # read a shared file once
+        results = list(self.iter_predictions(zip(lefts, rights, calibs, strict=True), mono=mono))
+        return results if batched else results[0]
+
+    def iter_predictions(
+        self,
+        pairs: Iterable[tuple[ImageLike, ImageLike | None, CalibLike]],
+        mono: bool = False,
+    ) -> Iterator[Prediction]:
+        """(left, right, calib) triples -> predictions in order, batch by batch.
+
+        Batch k + 1 is read and resized while batch k runs (jax dispatches
+        asynchronously), and batch k is yielded only after k + 1 is dispatched,
+        so whatever the caller does with a result overlaps the device's work.
+        """
+        pending: tuple[list[_Pair], jax.Array] | None = None
+        for index, chunk in enumerate(_batched(pairs, self.batch_size)):
+            prepared = [
+                self._prepare(left, right, load_calib(calib), index * self.batch_size + i, mono)
+                for i, (left, right, calib) in enumerate(chunk)
+            ]
+            out = self.forward(
+                np.stack([p.left for p in prepared]), np.stack([p.right for p in prepared])
+            )
+            if pending is not None:
+                yield from self._collect(*pending)
+            pending = (prepared, out)
+        if pending is not None:
+            yield from self._collect(*pending)
+
+    def _collect(self, chunk: list[_Pair], out: jax.Array) -> list[Prediction]:
+        disparity = np.asarray(out)  # waits for the device
+        return [self._finish(disparity[i], pair) for i, pair in enumerate(chunk)]

@@ -1,0 +1,196 @@
+"""`nbs predict` through the CLI: files written, pair matching, calibration, errors."""
+
+import re
+from pathlib import Path, PurePath
+
+import flax.linen as nn
+import jax
+import numpy as np
+import pytest
+
+from nbs_jax.checkpoint import save_checkpoint
+from nbs_jax.cli import main
+from nbs_jax.commands.predict import find_pairs, find_singles, pair_name, split_side
+from nbs_jax.config import load_config
+from nbs_jax.data import io
+from nbs_jax.errors import InputError
+from nbs_jax.inference import geometry
+from nbs_jax.model import abstract_params
+
+TINY = [
+    "model.size=test",
+    "resolution=(28,42)",
+    "model.pos_grid=8",
+    "model.decoder.features=16",
+    "model.decoder.out_channels=(8,16,16,32)",
+]
+MIDDLEBURY_CALIB = (
+    "cam0=[50 0 15; 0 50 11; 0 0 1]\ncam1=[50 0 17; 0 50 11; 0 0 1]\n"
+    "doffs=2\nbaseline=100\nwidth=31\nheight=23\n"
+)
+
+
+def random_params(config, seed=0):
+    """Fan-in scaled random weights (as in test_predictor.py)."""
+    rng = np.random.default_rng(seed)
+
+    def draw(path, leaf):
+        names = [k.key for k in path]
+        if names[-1] == "scale":
+            return np.full(leaf.shape, 1.0 if "norm" in names[-2] else 0.5, np.float32)
+        if names[-1] == "kernel":
+            qkv = names[-2] in ("query", "key", "value")
+            std = (leaf.shape[0] if qkv else np.prod(leaf.shape[:-1])) ** -0.5
+        else:
+            std = 0.1
+        return (std * rng.standard_normal(leaf.shape)).astype(np.float32)
+
+    return jax.tree_util.tree_map_with_path(draw, nn.unbox(abstract_params(config)))
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    config = load_config("nbs_tiny", TINY)
+    root = tmp_path_factory.mktemp("run")
+    save_checkpoint(root, 2, random_params(config), config)
+    return str(root)
+
+
+def write_pair(left: Path, right: Path, h=23, w=31, seed=0):
+    rng = np.random.default_rng(seed)
+    for path in (left, right):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        io.write_image(path, rng.integers(0, 256, (h, w, 3), np.uint8))
+
+
+def touch(root: Path, *names: str) -> None:
+    for name in names:
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_bytes(b"")
+
+
+# --------------------------------------------------------------------------- pair matching
+
+
+def test_side_markers():
+    cases = {
+        "Adirondack/im0.png": ("left", "Adirondack"),
+        "Adirondack/im1.png": ("right", "Adirondack"),
+        "left/0001.png": ("left", "0001"),
+        "0001_R.jpg": ("right", "0001"),
+        "scene/frame-r.png": ("right", "scene_frame"),
+        "image_3/000000_10.png": ("right", "000000_10"),
+        "colored_0/000007_10.png": ("left", "000007_10"),
+        "rail_0001.png": (None, "rail_0001"),  # no marker: "r" inside a word is not one
+        "left_right.png": (None, "pair"),  # both sides: not a view
+    }
+    for path, (side, name) in cases.items():
+        got_side, key = split_side(PurePath(path))
+        assert (got_side, pair_name(key)) == (side, name), path
+
+
+def test_find_pairs_in_folders_and_globs(tmp_path):
+    touch(tmp_path / "mb", "A/im0.png", "A/im1.png", "B/im0.png", "B/im1.png", "C/im0.png")
+    pairs = find_pairs(str(tmp_path / "mb"))
+    assert [(p.name, p.left.parent.name, p.right.name) for p in pairs] == [
+        ("A", "A", "im1.png"),
+        ("B", "B", "im1.png"),
+    ]
+    globbed = find_pairs(str(tmp_path / "mb/*/im0.png"), str(tmp_path / "mb/*/im1.png"))
+    assert [p.name for p in globbed] == ["A", "B"]
+
+    touch(tmp_path / "kitti", "image_2/000000_10.png", "image_3/000000_10.png", "image_2/x.png")
+    pairs = find_pairs(str(tmp_path / "kitti/image_2"), str(tmp_path / "kitti/image_3"))
+    assert [p.name for p in pairs] == ["000000_10"]  # x.png has no partner
+    assert [p.name for p in find_pairs(str(tmp_path / "kitti"))] == ["000000_10"]
+
+    touch(tmp_path / "lr", "left/s_0001_L.png", "right/s_0001_R.png", "left/s_0002_L.png",
+          "right/s_0002_R.png")  # fmt: skip
+    pairs = find_pairs(str(tmp_path / "lr/left"), str(tmp_path / "lr/right"))
+    assert [(p.name, p.right.name) for p in pairs] == [
+        ("s_0001", "s_0001_R.png"),
+        ("s_0002", "s_0002_R.png"),
+    ]
+    assert [p.name for p in find_singles(str(tmp_path / "lr/left"))] == ["s_0001", "s_0002"]
+
+    with pytest.raises(InputError, match="no left/right pairs"):
+        find_pairs(str(tmp_path / "lr/left"))
+    with pytest.raises(InputError, match="no such file or folder"):
+        find_pairs(str(tmp_path / "nowhere"), str(tmp_path / "lr/right"))
+    with pytest.raises(InputError, match="no image in"):
+        find_pairs(str(tmp_path / "kitti/image_3"), str(tmp_path / "lr/right"))
+
+
+# --------------------------------------------------------------------------- the command
+
+
+def test_one_pair_writes_every_output(checkpoint, tmp_path):
+    write_pair(tmp_path / "in/scene_L.png", tmp_path / "in/scene_R.png")
+    out = tmp_path / "out"
+    argv = ["predict", "--checkpoint", checkpoint, str(tmp_path / "in/scene_L.png"),
+            str(tmp_path / "in/scene_R.png"), "-o", str(out), "--fx", "50", "--baseline", "0.1",
+            "--resize-mode", "pad", "--ascii-ply"]  # fmt: skip
+    assert main(argv) == 0
+    disparity = io.read_pfm(out / "scene.pfm")
+    assert disparity.shape == (23, 31) and np.isfinite(disparity).all() and disparity.min() > 0
+    disp16 = io.read_png16(out / "scene_disp16.png")
+    np.testing.assert_array_equal(disp16, np.round(disparity * 256).astype(np.uint16))
+    assert io.read_image(out / "scene_color.png").shape == (23, 31, 3)
+    depth = np.load(out / "scene_depth.npy")
+    np.testing.assert_allclose(depth, 50 * 0.1 / disparity, rtol=1e-5)
+    points, colors = geometry.read_ply(out / "scene.ply")
+    assert len(points) == 23 * 31
+    np.testing.assert_allclose(points[:, 2], depth.reshape(-1), rtol=1e-5)
+    np.testing.assert_array_equal(colors, io.read_image(tmp_path / "in/scene_L.png").reshape(-1, 3))
+
+
+@pytest.mark.slow
+def test_folder_with_auto_calibration_batched_and_mono(checkpoint, tmp_path):
+    for i, scene in enumerate(["Alpha", "Beta", "Gamma"]):
+        write_pair(tmp_path / f"mb/{scene}/im0.png", tmp_path / f"mb/{scene}/im1.png", seed=i)
+        (tmp_path / f"mb/{scene}/calib.txt").write_text(MIDDLEBURY_CALIB)
+    out = tmp_path / "out"
+    argv = ["predict", "--checkpoint", checkpoint, str(tmp_path / "mb"), "-o", str(out),
+            "--calib", "auto", "--batch", "2"]  # fmt: skip
+    assert main(argv) == 0
+    for scene in ["Alpha", "Beta", "Gamma"]:
+        disparity = io.read_pfm(out / f"{scene}.pfm")
+        depth = np.load(out / f"{scene}_depth.npy")
+        np.testing.assert_allclose(depth, 50 * 0.1 / (disparity + 2), rtol=1e-5)  # mm -> m
+        assert (out / f"{scene}.ply").is_file()
+    assert main([*argv[:4], "-o", str(tmp_path / "mono"), "--mono"]) == 0
+    mono = io.read_pfm(tmp_path / "mono/Alpha.pfm")
+    assert mono.shape == (23, 31) and np.abs(mono - io.read_pfm(out / "Alpha.pfm")).max() > 1e-3
+    assert not (tmp_path / "mono/Alpha.ply").exists()
+
+
+def test_errors_name_the_file(checkpoint, tmp_path, capsys):
+    write_pair(tmp_path / "a/im0.png", tmp_path / "a/im1.png")
+    write_pair(tmp_path / "b/im0.png", tmp_path / "b/im1.png", w=30)
+    write_pair(tmp_path / "c/im0.png", tmp_path / "c/im1.png", h=10, w=12)
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d/im0.png").write_bytes(b"corrupt")
+    base = ["predict", "--checkpoint", checkpoint, "-o", str(tmp_path / "out")]
+    cases = [
+        ([str(tmp_path / "a/im0.png"), str(tmp_path / "a/missing.png")], "missing.png"),
+        ([str(tmp_path / "a/im0.png"), str(tmp_path / "b/im1.png")], r"b/im1\.png is 30x23"),
+        ([str(tmp_path / "c/im0.png"), str(tmp_path / "c/im1.png")], r"c/im0\.png: image 12x10"),
+        ([str(tmp_path / "d/im0.png"), str(tmp_path / "a/im1.png")], r"d/im0\.png"),
+        ([str(tmp_path / "a"), "--calib", str(tmp_path / "a/calib.txt")], r"a/calib\.txt"),
+        ([str(tmp_path / "a"), "--fx", "50"], "--fx and --baseline go together"),
+        ([str(tmp_path / "a"), "--calib", "auto", "--fx", "5"], "--calib or --fx/--baseline"),
+        ([str(tmp_path / "a"), "--calib", "auto"], r"no calib.txt/calib.json next to .*a/im0"),
+    ]
+    for args, pattern in cases:
+        assert main([*base, *args]) == 2, args
+        err = capsys.readouterr().err
+        assert "nbs predict: error:" in err and re.search(pattern, err), err
+    config = Path(tmp_path / "wider.py")
+    config.write_text(
+        "from nbs_jax.config import load_config\n"
+        f"def get_config():\n    return load_config('nbs_tiny', {[*TINY, 'model.width=48']!r})\n"
+    )
+    assert main([*base, str(tmp_path / "a"), "--config", str(config)]) == 2
+    assert "does not match the model of its config" in capsys.readouterr().err
+    assert main([*base[:2], str(tmp_path / "nowhere"), *base[3:], str(tmp_path / "a")]) == 2
+    assert "checkpoint path does not exist" in capsys.readouterr().err
