@@ -3,10 +3,9 @@
 import re
 from pathlib import Path, PurePath
 
-import flax.linen as nn
-import jax
 import numpy as np
 import pytest
+from helpers import TINY_MODEL, random_params
 
 from nbs_jax.checkpoint import save_checkpoint
 from nbs_jax.cli import main
@@ -15,37 +14,12 @@ from nbs_jax.config import load_config
 from nbs_jax.data import io
 from nbs_jax.errors import InputError
 from nbs_jax.inference import geometry
-from nbs_jax.model import abstract_params
 
-TINY = [
-    "model.size=test",
-    "resolution=(28,42)",
-    "model.pos_grid=8",
-    "model.decoder.features=16",
-    "model.decoder.out_channels=(8,16,16,32)",
-]
+TINY = [*TINY_MODEL, "resolution=(28,42)"]
 MIDDLEBURY_CALIB = (
     "cam0=[50 0 15; 0 50 11; 0 0 1]\ncam1=[50 0 17; 0 50 11; 0 0 1]\n"
     "doffs=2\nbaseline=100\nwidth=31\nheight=23\n"
 )
-
-
-def random_params(config, seed=0):
-    """Fan-in scaled random weights (as in test_predictor.py)."""
-    rng = np.random.default_rng(seed)
-
-    def draw(path, leaf):
-        names = [k.key for k in path]
-        if names[-1] == "scale":
-            return np.full(leaf.shape, 1.0 if "norm" in names[-2] else 0.5, np.float32)
-        if names[-1] == "kernel":
-            qkv = names[-2] in ("query", "key", "value")
-            std = (leaf.shape[0] if qkv else np.prod(leaf.shape[:-1])) ** -0.5
-        else:
-            std = 0.1
-        return (std * rng.standard_normal(leaf.shape)).astype(np.float32)
-
-    return jax.tree_util.tree_map_with_path(draw, nn.unbox(abstract_params(config)))
 
 
 @pytest.fixture(scope="module")

@@ -1,11 +1,10 @@
 """Predictor: sizes, the disparity scaling law, batching, input kinds, mono, errors."""
 
 import cv2
-import flax.linen as nn
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import TINY_MODEL, random_params
 
 from nbs_jax.checkpoint import save_checkpoint
 from nbs_jax.config import load_config
@@ -13,35 +12,9 @@ from nbs_jax.data import io
 from nbs_jax.errors import CheckpointError, ConfigError, DataError, InputError
 from nbs_jax.inference import Prediction, Predictor
 from nbs_jax.inference.predictor import as_rgb_float, model_forward
-from nbs_jax.model import abstract_params
 
 NATIVE = (28, 42)
-TINY = [
-    "model.size=test",
-    f"resolution={NATIVE}",
-    "model.pos_grid=8",
-    "model.decoder.features=16",
-    "model.decoder.out_channels=(8,16,16,32)",
-]
-
-
-def random_params(config, seed=0):
-    """Fan-in scaled random weights from the parameter shapes, so the output depends
-    on both views without saturating (and without compiling model.init)."""
-    rng = np.random.default_rng(seed)
-
-    def draw(path, leaf):
-        names = [k.key for k in path]
-        if names[-1] == "scale":  # norms at 1, LayerScale large enough to matter
-            return np.full(leaf.shape, 1.0 if "norm" in names[-2] else 0.5, np.float32)
-        if names[-1] == "kernel":
-            qkv = names[-2] in ("query", "key", "value")
-            std = (leaf.shape[0] if qkv else np.prod(leaf.shape[:-1])) ** -0.5
-        else:
-            std = 0.1
-        return (std * rng.standard_normal(leaf.shape)).astype(np.float32)
-
-    return jax.tree_util.tree_map_with_path(draw, nn.unbox(abstract_params(config)))
+TINY = [*TINY_MODEL, f"resolution={NATIVE}"]
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,34 @@
+"""Shared test helpers (importable from any test module as `helpers`)."""
+
+import flax.linen as nn
+import jax
+import numpy as np
+
+from nbs_jax.model import abstract_params
+
+# A model small enough to compile in seconds: 4 layers of width 32.
+TINY_MODEL = [
+    "model.size=test",
+    "model.pos_grid=8",
+    "model.decoder.features=16",
+    "model.decoder.out_channels=(8,16,16,32)",
+]
+
+
+def random_params(config, seed=0):
+    """Fan-in scaled random weights from the parameter shapes, so the output depends
+    on both views without saturating (and without compiling model.init)."""
+    rng = np.random.default_rng(seed)
+
+    def draw(path, leaf):
+        names = [k.key for k in path]
+        if names[-1] == "scale":  # norms at 1, LayerScale large enough to matter
+            return np.full(leaf.shape, 1.0 if "norm" in names[-2] else 0.5, np.float32)
+        if names[-1] == "kernel":
+            qkv = names[-2] in ("query", "key", "value")
+            std = (leaf.shape[0] if qkv else np.prod(leaf.shape[:-1])) ** -0.5
+        else:
+            std = 0.1
+        return (std * rng.standard_normal(leaf.shape)).astype(np.float32)
+
+    return jax.tree_util.tree_map_with_path(draw, nn.unbox(abstract_params(config)))
