@@ -32,6 +32,7 @@ import sys
 import time
 
 import numpy as np
+from _memory import reset_peak_rss, status_kib
 
 SPEED_CONFIG = "nbs_tiny"
 MEMORY_OVERRIDES = [
@@ -128,22 +129,6 @@ def resolution_for(tokens: int) -> tuple[int, int]:
     return 14 * gh, 14 * gw
 
 
-def _status_kib(field: str) -> int:
-    """A memory field of /proc/self/status (VmRSS: now, VmHWM: peak since reset)."""
-    with open("/proc/self/status") as f:
-        return next(int(line.split()[1]) for line in f if line.startswith(field + ":"))
-
-
-def _reset_peak_rss() -> bool:
-    """Resets this process's peak RSS (Linux: clear_refs 5 resets VmHWM)."""
-    try:
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")
-        return True
-    except OSError:
-        return False
-
-
 def memory_child(attention: str, tokens: int) -> None:
     """Compiles and runs one forward; prints a JSON line. Called in a fresh process.
 
@@ -163,12 +148,12 @@ def memory_child(attention: str, tokens: int) -> None:
     x = jax.device_put(np.random.default_rng(0).uniform(0, 1, (1, h, w, 3)).astype(np.float32))
     compiled = jax.jit(model_forward(config)).lower(params, x, x).compile()
     stats = compiled.memory_analysis()
-    idle = _status_kib("VmRSS")
-    reset = _reset_peak_rss()
+    idle = status_kib("VmRSS")
+    reset = reset_peak_rss()
     start = time.perf_counter()
     compiled(params, x, x).block_until_ready()
     seconds = time.perf_counter() - start
-    forward_peak = _status_kib("VmHWM")
+    forward_peak = status_kib("VmHWM")
     maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
     xla = stats.temp_size_in_bytes + stats.argument_size_in_bytes + stats.output_size_in_bytes
     print(json.dumps({

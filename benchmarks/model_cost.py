@@ -20,6 +20,8 @@ import subprocess
 import sys
 import time
 
+from _memory import reset_peak_rss, status_kib
+
 SIZES = {"S": "nbs_small", "B": "nbs_base", "L": "nbs_vitl_966x546"}
 
 
@@ -64,6 +66,10 @@ def child(args: argparse.Namespace) -> None:
     t = time.perf_counter()
     forward(params, left, right).block_until_ready()
     compile_s = time.perf_counter() - t
+    # The forward's own peak: weights and inputs resident, compilation excluded.
+    reset_peak_rss()
+    forward(params, left, right).block_until_ready()
+    forward_peak_gb = status_kib("VmHWM") / 2**20
     mm_before = matmul_flops_per_s("float32")
     times = []
     for _ in range(args.repeats):
@@ -92,6 +98,7 @@ def child(args: argparse.Namespace) -> None:
                 "achieved_flops_per_s": achieved,
                 "matmul_flops_per_s": mm,
                 "efficiency": achieved / mm,
+                "forward_peak_rss_gb": forward_peak_gb,
                 "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
             }
         )
@@ -147,12 +154,14 @@ def main() -> None:
                     f"{r['achieved_flops_per_s'] / 1e9:6.1f} GFLOP/s = "
                     f"{r['efficiency']:.2f} x matmul "
                     f"({r['matmul_flops_per_s'] / 1e9:.1f} GFLOP/s)  "
-                    f"peak RSS {r['peak_rss_gb']:.2f} GB",
+                    f"forward peak RSS {r['forward_peak_rss_gb']:.2f} GB",
                     flush=True,
                 )
     mem = run_child("L", "546x966", "blocked", 1)
     print(
-        f"memory: ViT-L fp32 966x546 blocked attention: peak RSS {mem['peak_rss_gb']:.2f} GB "
+        f"memory: ViT-L fp32 966x546 blocked attention: forward peak RSS "
+        f"{mem['forward_peak_rss_gb']:.2f} GB "
+        f"(process peak incl. compile {mem['peak_rss_gb']:.2f} GB) "
         f"(target <= 2.5 GB; weights {mem['params'] * 4 / 2**30:.2f} GB), "
         f"forward {mem['forward_median_s']:.1f} s, efficiency {mem['efficiency']:.2f}",
         flush=True,
