@@ -151,7 +151,7 @@ def base_config() -> ConfigDict:
     # between stages); the optimizer state always starts fresh.
     c.init_from = ConfigDict()
     c.init_from.checkpoint = ""  # a workdir, checkpoint root or step dir; "" = random init
-    c.init_from.parts = "all"  # "all", or parameter path prefixes such as ("encoder",)
+    c.init_from.parts = ()  # parameter path prefixes such as ("encoder",); () = all
     # A positional grid of another size is "resample"d (antialiased bicubic),
     # or refused with "exact".
     c.init_from.pos_embed = "resample"

@@ -97,6 +97,51 @@ def _dense_init():
     return nn.initializers.truncated_normal(0.02)
 
 
+class HeadProjection(nn.Module):
+    """x (..., D) -> (..., H, hd), kernel (D, H, hd).
+
+    Explicit params instead of nn.DenseGeneral, which initialises its kernel
+    flattened to 2-D, so a 3-axis logical sharding cannot be applied at init.
+    """
+
+    num_heads: int
+    head_dim: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param(
+            "kernel",
+            _logical(_dense_init(), ("embed", "heads", "head_dim")),
+            (x.shape[-1], self.num_heads, self.head_dim),
+        )
+        bias = self.param(
+            "bias",
+            _logical(nn.initializers.zeros, ("heads", "head_dim")),
+            (self.num_heads, self.head_dim),
+        )
+        y = jnp.einsum("...d,dhk->...hk", x.astype(self.dtype), kernel.astype(self.dtype))
+        return y + bias.astype(self.dtype)
+
+
+class HeadOutput(nn.Module):
+    """(..., H, hd) -> (..., D), kernel (H, hd, D)."""
+
+    width: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param(
+            "kernel",
+            _logical(_dense_init(), ("heads", "head_dim", "embed")),
+            (*x.shape[-2:], self.width),
+        )
+        bias = self.param("bias", _logical(nn.initializers.zeros, ("embed",)), (self.width,))
+        y = jnp.einsum("...hk,hkd->...d", x.astype(self.dtype), kernel.astype(self.dtype))
+        return y + bias.astype(self.dtype)
+
+
 class Attention(nn.Module):
     num_heads: int
     attention: str = "xla"
@@ -107,27 +152,13 @@ class Attention(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         width = x.shape[-1]
         head_dim = width // self.num_heads
-
-        def proj(name):
-            return nn.DenseGeneral(
-                (self.num_heads, head_dim),
-                dtype=self.dtype,
-                kernel_init=_logical(_dense_init(), ("embed", "heads", "head_dim")),
-                bias_init=_logical(nn.initializers.zeros, ("heads", "head_dim")),
-                name=name,
-            )(x)
-
-        q, k, v = proj("query"), proj("key"), proj("value")
+        q, k, v = (
+            HeadProjection(self.num_heads, head_dim, self.dtype, name=n)(x)
+            for n in ("query", "key", "value")
+        )
         out = get_attention(self.attention, self.block_size)(q, k, v)
         out = nn.with_logical_constraint(out, ("batch", "length", "heads", "head_dim"))
-        return nn.DenseGeneral(
-            width,
-            axis=(-2, -1),
-            dtype=self.dtype,
-            kernel_init=_logical(_dense_init(), ("heads", "head_dim", "embed")),
-            bias_init=_logical(nn.initializers.zeros, ("embed",)),
-            name="out",
-        )(out)
+        return HeadOutput(width, self.dtype, name="out")(out)
 
 
 class Mlp(nn.Module):

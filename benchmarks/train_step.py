@@ -1,0 +1,220 @@
+"""Train-step cost on this CPU: step time, samples/s and MFU; peak memory of remat.
+
+    python benchmarks/train_step.py [--repeats 3] [--skip-memory]
+
+Each case runs the real jitted train step of `nbs_jax.train.step` (loss,
+Muon-AdamW, clipping, donation) on one CPU device with a random batch:
+
+- step time: median over `--repeats` steps after a warm-up step;
+- MFU = FLOPs of one step (XLA's cost analysis of the compiled step) / step
+  time / FLOP/s of a same-dtype (fp32) matmul measured in the same process
+  (the better of a measurement before and after the steps);
+- the small config runs at its native 966x546; the base config at 490x280
+  (half size, our reduction to keep the runtime to minutes).
+
+Memory: one train step of the small config at the paper's high-resolution
+token count (1932x1330: 2 x 13110 patch tokens, blocked attention), with and
+without `model.remat`, from the compiled step's `memory_analysis()`
+(arguments + outputs + temporaries - donated aliases). Nothing is run, so it
+costs two compilations. On XLA:CPU the two come out alike: its pipeline
+removes the optimization barriers that `jax.checkpoint` places before CSE
+merges the recomputation back into the forward pass, so per-block remat of an
+unrolled layer stack saves nothing here (a `lax.scan` over layers keeps it);
+on GPU/TPU the barriers hold. The figure is still the real CPU peak.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from nbs_jax.config import load_config  # noqa: E402
+from nbs_jax.model import build_model  # noqa: E402
+from nbs_jax.optim import build_optimizer  # noqa: E402
+from nbs_jax.train import mesh as mesh_lib  # noqa: E402
+from nbs_jax.train import partitioning  # noqa: E402
+from nbs_jax.train.loop import tokens_per_pair  # noqa: E402
+from nbs_jax.train.state import TrainState, abstract_params, state_shardings  # noqa: E402
+from nbs_jax.train.step import make_train_step  # noqa: E402
+
+GB = 1024**3
+
+
+def matmul_flops_per_s(dtype=jnp.float32, repeats: int = 5) -> float:
+    """FLOP/s of a transformer-MLP-shaped product, (tokens, D) @ (D, 4D)."""
+    m, k, n = 5392, 768, 3072
+    a = jax.random.normal(jax.random.key(0), (m, k), dtype)
+    b = jax.random.normal(jax.random.key(1), (k, n), dtype)
+    f = jax.jit(lambda a, b: a @ b)
+    f(a, b).block_until_ready()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        f(a, b).block_until_ready()
+        times.append(time.perf_counter() - t)
+    return 2 * m * k * n / statistics.median(times)
+
+
+class Case:
+    """A config's train step on one device, with random parameters and batch."""
+
+    def __init__(self, name: str, overrides: list[str]):
+        self.config = load_config(name, ["train.microbatches=1", "mesh.data=1", *overrides])
+        c = self.config
+        self.mesh = mesh_lib.make_mesh(c.mesh, jax.devices()[:1])
+        self.rules = partitioning.logical_rules(c.mesh, self.mesh)
+        self.model = build_model(c)
+        self.tx, self.schedules = build_optimizer(c, abstract_params(self.model, c))
+        self.abstract, self.shardings = state_shardings(
+            self.model, c, self.tx, self.mesh, self.rules
+        )
+        self.step = make_train_step(
+            self.model, c, self.tx, self.schedules, self.mesh, self.rules, self.shardings
+        )
+        b, (h, w) = c.train.batch_size, c.resolution
+        self.batch_spec = {
+            "left": jax.ShapeDtypeStruct((b, h, w, 3), jnp.uint8),
+            "right": jax.ShapeDtypeStruct((b, h, w, 3), jnp.uint8),
+            "disparity": jax.ShapeDtypeStruct((b, h, w), jnp.float32),
+            "valid": jax.ShapeDtypeStruct((b, h, w), jnp.bool_),
+        }
+
+    def compile(self):
+        with jax.set_mesh(self.mesh):
+            return self.step.jitted.lower(self.abstract, self.batch_spec).compile()
+
+    def random_state(self, seed: int = 0) -> TrainState:
+        # Random weights from numpy: timing does not need the real initialisers,
+        # and this skips compiling them.
+        rng = np.random.default_rng(seed)
+
+        def leaf(s):
+            if jnp.issubdtype(s.dtype, jnp.floating):
+                return (0.02 * rng.standard_normal(s.shape)).astype(s.dtype)
+            return np.zeros(s.shape, s.dtype)
+
+        state = jax.tree.map(leaf, self.abstract)
+        return jax.device_put(state, self.shardings)
+
+    def random_batch(self, seed: int = 0) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng(seed)
+        s = self.batch_spec
+        return {
+            "left": rng.integers(0, 256, s["left"].shape, dtype=np.uint8),
+            "right": rng.integers(0, 256, s["right"].shape, dtype=np.uint8),
+            "disparity": rng.uniform(1, 64, s["disparity"].shape).astype(np.float32),
+            "valid": rng.uniform(size=s["valid"].shape) > 0.1,
+        }
+
+
+def time_case(label: str, name: str, overrides: list[str], repeats: int) -> dict:
+    case = Case(name, overrides)
+    t0 = time.perf_counter()
+    compiled = case.compile()
+    compile_s = time.perf_counter() - t0
+    analysis = compiled.cost_analysis()
+    flops = float((analysis[0] if isinstance(analysis, (list, tuple)) else analysis)["flops"])
+    mm_before = matmul_flops_per_s()
+    state = case.random_state()
+    batch = jax.device_put(case.random_batch(), partitioning.batch_sharding(case.mesh, case.rules))
+    state, metrics = compiled(state, batch)  # warm-up
+    jax.block_until_ready(metrics)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        state, metrics = compiled(state, batch)
+        jax.block_until_ready((state, metrics))
+        times.append(time.perf_counter() - t)
+    mm_after = matmul_flops_per_s()
+    step_s = statistics.median(times)
+    mm = max(mm_before, mm_after)
+    c = case.config
+    pairs = c.train.batch_size
+    row = {
+        "case": label,
+        "config": name,
+        "resolution": list(c.resolution),
+        "batch": pairs,
+        "compile_s": compile_s,
+        "step_s": step_s,
+        "samples_per_s": pairs / step_s,
+        "tokens_per_s": pairs * tokens_per_pair(c) / step_s,
+        "step_tflops": flops / 1e12,
+        "achieved_gflops_per_s": flops / step_s / 1e9,
+        "matmul_gflops_per_s": mm / 1e9,
+        "mfu": flops / step_s / mm,
+        "loss_finite": bool(np.isfinite(float(metrics["loss"]))),
+    }
+    print(
+        f"{label:<28} {row['resolution'][1]}x{row['resolution'][0]} batch {pairs}: "
+        f"step {step_s:7.2f} s  {row['samples_per_s']:6.3f} samples/s  "
+        f"{row['tokens_per_s']:8.0f} tokens/s  {row['step_tflops']:.3f} TFLOP/step  "
+        f"MFU {row['mfu']:.2f} (matmul {mm / 1e9:.1f} GFLOP/s)  [compile {compile_s:.0f} s]",
+        flush=True,
+    )
+    return row
+
+
+def memory_case(remat: bool) -> dict:
+    overrides = [
+        "resolution=(1330,1932)",
+        "model.pos_grid=296",
+        "model.attention=blocked",
+        f"model.remat={remat}",
+        "train.batch_size=1",
+    ]
+    case = Case("nbs_small", overrides)
+    m = case.compile().memory_analysis()
+    peak = m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+    peak -= m.alias_size_in_bytes
+    row = {
+        "remat": remat,
+        "tokens_per_view": tokens_per_pair(case.config) // 2,
+        "arguments_gb": m.argument_size_in_bytes / GB,
+        "temporaries_gb": m.temp_size_in_bytes / GB,
+        "peak_gb": peak / GB,
+    }
+    print(
+        f"small 1932x1330 remat={str(remat):<5}: peak {row['peak_gb']:.2f} GiB "
+        f"(temporaries {row['temporaries_gb']:.2f} GiB, state {row['arguments_gb']:.2f} GiB, "
+        f"{row['tokens_per_view']} tokens per view)",
+        flush=True,
+    )
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--skip-memory", action="store_true")
+    args = parser.parse_args()
+    print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}, {os.cpu_count()} CPUs")
+    rows = [
+        time_case("small (ViT-S) native", "nbs_small", ["train.batch_size=1"], args.repeats),
+        time_case(
+            "base (ViT-B) half-size",
+            "nbs_base",
+            ["train.batch_size=1", "resolution=(280,490)"],
+            args.repeats,
+        ),
+    ]
+    memory = [] if args.skip_memory else [memory_case(True), memory_case(False)]
+    if len(memory) == 2:
+        print(
+            f"remat cuts the step's peak memory {memory[1]['peak_gb'] / memory[0]['peak_gb']:.1f}x"
+        )
+    print(json.dumps({"rows": rows, "memory": memory}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,173 @@
+"""Logical-axis rules: how the model's named axes map onto the mesh.
+
+The model names every parameter axis ('embed', 'heads', 'head_dim', 'mlp',
+'conv_in', 'conv_out', 'norm' or None) and constrains its activations with
+('batch', 'view', 'length', 'embed'), ('batch', 'length', 'heads',
+'head_dim') and ('batch', 'length', 'mlp'). A rule set is an ordered tuple of
+(logical axis, mesh axes) pairs; flax applies them in order and skips a rule
+whose mesh axes are already taken in that array, so one 'embed' rule shards
+parameters over fsdp while activations, whose 'batch' came first and took
+fsdp, keep 'embed' whole. Presets (`mesh.rules`):
+
+- "dp": data parallel. The batch is split over data and fsdp; everything
+  else is replicated.
+- "fsdp": ZeRO-3. As "dp", plus parameters and optimizer state split over
+  fsdp along 'embed' (decoder convs along 'conv_out'); XLA all-gathers each
+  weight where it is used and reduce-scatters its gradient.
+- "tp": tensor (Megatron) parallel: attention heads and the MLP hidden axis
+  over tensor; the batch over data and fsdp.
+- "fsdp_tp": both.
+- "auto" (default): the preset that uses every mesh axis larger than 1.
+
+Explicit rules may be given instead, e.g. `mesh.rules=(("batch", ("data",
+"fsdp")), ("mlp", "tensor"))`. A rule that does not divide an axis (3 heads
+on tensor=2) leaves that axis replicated rather than failing, and under fsdp
+a parameter that no rule shards over fsdp gets its largest divisible axis
+sharded (big_vision's rule), if it has at least `mesh.fsdp_min_size` elements.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from nbs_jax.config import ConfigDict
+from nbs_jax.errors import ConfigError
+from nbs_jax.train.mesh import MESH_AXES
+
+Rules = tuple[tuple[str, Any], ...]
+
+_BATCH = ("batch", ("data", "fsdp"))
+_FSDP = (("embed", "fsdp"), ("conv_out", "fsdp"))
+_TENSOR = (("heads", "tensor"), ("mlp", "tensor"))
+
+PRESETS: dict[str, Rules] = {
+    "dp": (_BATCH,),
+    "fsdp": (_BATCH, *_FSDP),
+    "tp": (_BATCH, *_TENSOR),
+    "fsdp_tp": (_BATCH, *_TENSOR, *_FSDP),
+}
+
+
+def _auto_preset(mesh: Mesh) -> str:
+    fsdp, tensor = mesh.shape["fsdp"] > 1, mesh.shape["tensor"] > 1
+    return {(False, False): "dp", (True, False): "fsdp", (False, True): "tp"}.get(
+        (fsdp, tensor), "fsdp_tp"
+    )
+
+
+def _check_rules(rules: Any) -> Rules:
+    out = []
+    for rule in rules:
+        if not (isinstance(rule, (tuple, list)) and len(rule) == 2 and isinstance(rule[0], str)):
+            raise ConfigError(
+                f"mesh.rules: each rule is (logical_axis, mesh_axes), got {rule!r}; "
+                f"or name a preset: auto, {', '.join(PRESETS)}"
+            )
+        name, axes = rule
+        axes = tuple(axes) if isinstance(axes, (tuple, list)) else axes
+        for a in axes if isinstance(axes, tuple) else (axes,):
+            if a is not None and a not in MESH_AXES:
+                raise ConfigError(f"mesh.rules: '{name}' maps to unknown mesh axis {a!r}")
+        out.append((name, axes))
+    return tuple(out)
+
+
+def logical_rules(mesh_config: ConfigDict, mesh: Mesh) -> Rules:
+    """The rule set of `mesh.rules` (a preset name or explicit pairs)."""
+    rules = mesh_config.rules
+    if isinstance(rules, str):
+        name = _auto_preset(mesh) if rules == "auto" else rules
+        if name not in PRESETS:
+            raise ConfigError(
+                f"mesh.rules must be 'auto', one of {sorted(PRESETS)} or rule pairs, got {rules!r}"
+            )
+        return PRESETS[name]
+    return _check_rules(rules)
+
+
+def _axis_size(mesh: Mesh, axes: Any) -> int:
+    if axes is None:
+        return 1
+    names = axes if isinstance(axes, tuple) else (axes,)
+    return math.prod(mesh.shape[a] for a in names)
+
+
+def _used(spec: Sequence[Any]) -> set[str]:
+    used = set()
+    for axes in spec:
+        used.update(axes if isinstance(axes, tuple) else (() if axes is None else (axes,)))
+    return used
+
+
+def mesh_spec(
+    logical: PartitionSpec | Sequence[str | None] | None,
+    shape: Sequence[int],
+    mesh: Mesh,
+    rules: Rules,
+    fsdp_min_size: int = 0,
+) -> PartitionSpec:
+    """The mesh PartitionSpec of one array from its logical axes and shape."""
+    spec = list(nn.logical_to_mesh_axes(tuple(logical or ()), rules)) if logical else []
+    spec += [None] * (len(shape) - len(spec))
+    # Uneven shards would need padding; replicate such an axis instead.
+    spec = [
+        a if dim % _axis_size(mesh, a) == 0 else None for a, dim in zip(spec, shape, strict=True)
+    ]
+    fsdp = mesh.shape.get("fsdp", 1)
+    if (
+        fsdp > 1
+        and "fsdp" not in _used(spec)
+        and any(_uses_fsdp(axes) for _, axes in rules)
+        and math.prod(shape) >= max(fsdp_min_size, 1)
+    ):
+        free = [i for i, a in enumerate(spec) if a is None and shape[i] % fsdp == 0]
+        if free:
+            spec[max(free, key=lambda i: shape[i])] = "fsdp"
+    return PartitionSpec(*spec)
+
+
+def _uses_fsdp(axes: Any) -> bool:
+    """Whether a rule shards parameters over fsdp (the batch rule does not count)."""
+    return axes == "fsdp"
+
+
+def tree_shardings(
+    logical_tree: Any,
+    abstract_tree: Any,
+    mesh: Mesh,
+    rules: Rules,
+    fsdp_min_size: int = 0,
+) -> Any:
+    """NamedShardings for a tree of arrays (or ShapeDtypeStructs) given the
+    PartitionSpecs of their logical axes, a tree of the same structure."""
+    is_spec = lambda x: isinstance(x, PartitionSpec) or x is None
+    return jax.tree.map(
+        lambda logical, x: NamedSharding(
+            mesh, mesh_spec(logical, x.shape, mesh, rules, fsdp_min_size)
+        ),
+        logical_tree,
+        abstract_tree,
+        is_leaf=is_spec,
+    )
+
+
+def batch_spec(rules: Rules, ndim: int = 1, leading: int = 0) -> PartitionSpec:
+    """PartitionSpec of a batch array: axis `leading` is 'batch', the rest whole."""
+    batch_axes = nn.logical_to_mesh_axes(("batch",), rules)[0]
+    return PartitionSpec(*([None] * leading), batch_axes, *([None] * (ndim - leading - 1)))
+
+
+def batch_sharding(mesh: Mesh, rules: Rules) -> NamedSharding:
+    """Sharding of every batch array (B, ...): split along B, whole elsewhere."""
+    return NamedSharding(mesh, batch_spec(rules))
+
+
+def batch_shards(mesh: Mesh, rules: Rules) -> int:
+    """Number of ways the batch axis is split."""
+    return _axis_size(mesh, nn.logical_to_mesh_axes(("batch",), rules)[0])

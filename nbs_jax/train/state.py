@@ -1,0 +1,128 @@
+"""The train state, and creating it born sharded.
+
+`jax.eval_shape` gives the state's shapes without allocating anything, the
+logical axes of the params (and, through `opt_state_logical_axes`, of the
+optimizer state) give each leaf's sharding, and `jax.jit(init,
+out_shardings=...)` then materialises every leaf directly in its shards: no
+device or host ever holds a whole unsharded copy of the model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from nbs_jax.config import ConfigDict
+from nbs_jax.model import NBS, dummy_inputs
+from nbs_jax.optim import opt_state_logical_axes
+from nbs_jax.train import partitioning
+
+
+@flax.struct.dataclass
+class TrainState:
+    step: jax.Array  # int32 scalar: optimizer steps taken
+    params: Any
+    opt_state: Any
+    rng: jax.Array  # uint32 raw key data; folded with `step` in every train step
+
+
+def seed_key(seed: int) -> jax.Array:
+    """The raw (uint32) key data of `seed`, which checkpoints store as is."""
+    return jax.random.key_data(jax.random.key(seed))
+
+
+def _split(rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(key for parameter init, raw key data of the training rng)."""
+    init_key, train_key = jax.random.split(jax.random.wrap_key_data(rng))
+    return init_key, jax.random.key_data(train_key)
+
+
+def _init_params(model: NBS, config: ConfigDict, rng: jax.Array) -> Any:
+    # Parameter shapes do not depend on the input size (the PE grid is fixed),
+    # so the smallest legal input keeps tracing cheap; jit drops the forward anyway.
+    p = model.encoder.patch_size
+    left, right = dummy_inputs(config, resolution=(p, p))
+    return model.init(rng, left, right)["params"]
+
+
+def abstract_params(model: NBS, config: ConfigDict) -> Any:
+    """Parameter ShapeDtypeStructs (unboxed), without allocating anything."""
+    return jax.eval_shape(
+        lambda r: nn.unbox(_init_params(model, config, _split(r)[0])), seed_key(0)
+    )
+
+
+def param_logical_axes(model: NBS, config: ConfigDict) -> Any:
+    """PartitionSpecs of logical axis names, a tree like the params."""
+    boxed = jax.eval_shape(lambda r: _init_params(model, config, _split(r)[0]), seed_key(0))
+    return nn.get_partition_spec(boxed)
+
+
+def state_shardings(
+    model: NBS,
+    config: ConfigDict,
+    tx: optax.GradientTransformation,
+    mesh: Mesh,
+    rules: partitioning.Rules,
+) -> tuple[TrainState, TrainState]:
+    """(abstract state of ShapeDtypeStructs, state of NamedShardings)."""
+    logical = param_logical_axes(model, config)
+
+    def init(rng):
+        init_key, train_rng = _split(rng)
+        params = nn.unbox(_init_params(model, config, init_key))
+        return TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), train_rng)
+
+    abstract = jax.eval_shape(init, seed_key(0))
+    min_size = config.mesh.fsdp_min_size
+    replicated = NamedSharding(mesh, PartitionSpec())
+    shardings = TrainState(
+        step=replicated,
+        params=partitioning.tree_shardings(logical, abstract.params, mesh, rules, min_size),
+        opt_state=partitioning.tree_shardings(
+            opt_state_logical_axes(abstract.opt_state, logical),
+            abstract.opt_state,
+            mesh,
+            rules,
+            min_size,
+        ),
+        rng=replicated,
+    )
+    return abstract, shardings
+
+
+def with_shardings(abstract: Any, shardings: Any) -> Any:
+    """ShapeDtypeStructs carrying their target sharding (orbax restore targets)."""
+    return jax.tree.map(
+        lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract, shardings
+    )
+
+
+def create_train_state(
+    model: NBS,
+    config: ConfigDict,
+    tx: optax.GradientTransformation,
+    shardings: TrainState,
+    merge: Callable[[Any, Any], Any] | None = None,
+    loaded: Any = None,
+) -> TrainState:
+    """A fresh state, born sharded. `merge(params, loaded)` (init_from) replaces
+    parts of the fresh parameters with `loaded` ones before the optimizer state
+    is initialised, inside the same jitted computation."""
+    rng = seed_key(config.seed)
+
+    def init(rng, loaded):
+        init_key, train_rng = _split(rng)
+        params = nn.unbox(_init_params(model, config, init_key))
+        if merge is not None:
+            params = merge(params, loaded)
+        return TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), train_rng)
+
+    return jax.jit(init, out_shardings=shardings)(rng, loaded)

@@ -1,0 +1,118 @@
+"""Where training metrics go: stdout (a tqdm bar and one line per record),
+`<workdir>/metrics.jsonl` and TensorBoard event files (`<workdir>/tensorboard`).
+
+Only process 0 writes. A resumed run appends to the same files; records of
+steps after the restored checkpoint may then appear twice, the later one
+being the run that continued.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+
+from tqdm import tqdm
+
+# Shown on the stdout line, in this order, when present.
+_LINE_KEYS = ("loss", "l1", "gm", "grad_norm", "lr/muon", "lr/adamw")
+
+
+def _fmt(value: float) -> str:
+    if value != 0 and (abs(value) < 1e-3 or abs(value) >= 1e4):
+        return f"{value:.3e}"
+    return f"{value:.4g}"
+
+
+class MetricWriter:
+    def __init__(
+        self,
+        workdir: str | Path,
+        *,
+        enabled: bool,
+        total_steps: int,
+        start_step: int,
+        progress_bar: bool = True,
+        tensorboard: bool = True,
+    ):
+        self.enabled = enabled
+        self.total_steps = total_steps
+        self._jsonl = None
+        self._tb = None
+        self._bar = None
+        if not enabled:
+            return
+        workdir = Path(workdir)
+        workdir.mkdir(parents=True, exist_ok=True)
+        self._jsonl = open(workdir / "metrics.jsonl", "a", buffering=1)  # noqa: SIM115
+        if tensorboard:
+            from tensorboardX import SummaryWriter  # heavy import; only when used
+
+            self._tb = SummaryWriter(str(workdir / "tensorboard"))
+        if progress_bar:
+            self._bar = tqdm(
+                total=total_steps,
+                initial=start_step,
+                desc="train",
+                unit="step",
+                dynamic_ncols=True,
+                disable=None,  # no bar when stdout is not a terminal (batch logs)
+            )
+
+    def write(self, step: int, scalars: Mapping[str, float]) -> None:
+        """One record: a JSONL line, TensorBoard scalars and a stdout line."""
+        if not self.enabled:
+            return
+        clean = {k: float(v) for k, v in scalars.items()}
+        record = {
+            "step": int(step),
+            **{k: (v if math.isfinite(v) else str(v)) for k, v in clean.items()},
+        }
+        self._jsonl.write(json.dumps(record) + "\n")
+        if self._tb is not None:
+            for key, value in clean.items():
+                self._tb.add_scalar(key, value, step)
+            self._tb.flush()
+        shown = [k for k in _LINE_KEYS if k in clean] + [
+            k for k in ("samples_per_s", "step_time_s") if k in clean
+        ]
+        if not shown:  # e.g. an eval record
+            shown = sorted(clean)
+        line = f"step {step}/{self.total_steps} " + " ".join(f"{k} {_fmt(clean[k])}" for k in shown)
+        self.print(line)
+        if self._bar is not None and "loss" in clean:
+            self._bar.set_postfix(loss=f"{clean['loss']:.4g}", refresh=False)
+
+    def advance(self, steps: int = 1) -> None:
+        if self._bar is not None:
+            self._bar.update(steps)
+
+    def print(self, text: str) -> None:
+        if not self.enabled:
+            return
+        if self._bar is not None:
+            self._bar.write(text, file=sys.stdout)
+        else:
+            print(text, flush=True)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+        if self._tb is not None:
+            self._tb.close()
+        if self._jsonl is not None:
+            self._jsonl.close()
+        self._bar = self._tb = self._jsonl = None
+
+
+def read_jsonl(path: str | Path) -> list[dict]:
+    """Records of a metrics.jsonl; for steps logged twice (a resumed run), the last."""
+    by_key: dict[tuple[int, bool], dict] = {}
+    for line in Path(path).read_text().splitlines():
+        if line.strip():
+            record = json.loads(line)
+            is_eval = any(k.startswith("eval/") for k in record)
+            by_key[(record["step"], is_eval)] = record
+    return [by_key[k] for k in sorted(by_key)]

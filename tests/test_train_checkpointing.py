@@ -1,0 +1,174 @@
+"""Training checkpoints (save on one mesh, restore onto another) and init_from."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import TINY_MODEL, random_params
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from nbs_jax.checkpoint import save_checkpoint
+from nbs_jax.config import load_config
+from nbs_jax.data.pipeline import build_train_iterator
+from nbs_jax.errors import CheckpointError, ConfigError
+from nbs_jax.model import build_model
+from nbs_jax.pos_embed import upsample_grid
+from nbs_jax.train import init_from, partitioning
+from nbs_jax.train import mesh as mesh_lib
+from nbs_jax.train.checkpointing import TrainCheckpointer
+from nbs_jax.train.state import TrainState, abstract_params, param_logical_axes
+
+DATA = [
+    "resolution=(28,56)",
+    "data.train=(('synthetic:100@seed=1,max_disp=12', 1.0),)",
+    "data.workers=0",
+    "train.batch_size=4",
+]
+
+
+def _config(*overrides):
+    return load_config("nbs_tiny", [*TINY_MODEL, *DATA, *overrides])
+
+
+def _toy_state(mesh, specs, seed=0):
+    """A TrainState of small arrays laid out by `specs` (no model needed)."""
+    rng = np.random.default_rng(seed)
+    values = {"w": rng.standard_normal((8, 4)), "b": rng.standard_normal((8,))}
+    params = {
+        k: jax.device_put(v.astype(np.float32), NamedSharding(mesh, specs[k]))
+        for k, v in values.items()
+    }
+    opt_state = {"mu": jax.tree.map(lambda x: x * 2, params), "count": jnp.asarray(3, jnp.int32)}
+    replicated = NamedSharding(mesh, P())
+    return TrainState(
+        step=jax.device_put(jnp.asarray(7, jnp.int32), replicated),
+        params=params,
+        opt_state=opt_state,
+        rng=jax.device_put(jnp.asarray([1, 2], jnp.uint32), replicated),
+    )
+
+
+def _shardings(state):
+    return jax.tree.map(lambda x: x.sharding, state)
+
+
+def test_restore_onto_another_mesh_reshards_and_restores_the_data_order(tmp_path):
+    config = _config("checkpoint.async_save=True")
+    devices = np.asarray(jax.devices())
+    mesh_a = jax.sharding.Mesh(devices.reshape(8, 1), ("x", "y"))
+    mesh_b = jax.sharding.Mesh(devices.reshape(2, 4), ("x", "y"))
+    state = _toy_state(mesh_a, {"w": P("x", None), "b": P("x")})
+    data = build_train_iterator(config)
+    next(data)
+    ckpt = TrainCheckpointer(tmp_path, config)
+    ckpt.save(state, data, config, {"mesh": {"x": 8}})
+    ckpt.close()
+    expected_next = next(data)
+
+    target = _toy_state(mesh_b, {"w": P("y", "x"), "b": P(None)}, seed=1)
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), target)
+    fresh = build_train_iterator(config)
+    ckpt = TrainCheckpointer(tmp_path, config)
+    assert ckpt.latest_step() == 7
+    restored, meta = ckpt.restore(7, abstract, _shardings(target), fresh)
+    ckpt.close()
+    assert meta["mesh"] == {"x": 8} and meta["step"] == 7
+    assert restored.params["w"].sharding.spec == P("y", "x")  # the new layout
+    assert restored.params["w"].sharding.mesh.shape == mesh_b.shape
+    for got, want in zip(jax.tree.leaves(restored), jax.tree.leaves(state), strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    batch = next(fresh)  # the iterator continues where the saved one stood
+    for key in expected_next:
+        np.testing.assert_array_equal(batch[key], expected_next[key])
+
+
+def test_a_params_only_checkpoint_is_not_resumed(tmp_path):
+    config = _config()
+    save_checkpoint(tmp_path, 3, {"encoder": {"x": np.zeros(2)}}, config)
+    ckpt = TrainCheckpointer(tmp_path, config)
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), ("x",))
+    state = _toy_state(mesh, {"w": P(), "b": P()})
+    with pytest.raises(CheckpointError, match="not a training checkpoint .*init_from"):
+        ckpt.restore(3, state, _shardings(state), build_train_iterator(config))
+    ckpt.close()
+
+
+class _Target:
+    """The new run's parameter shapes and shardings (an FSDP mesh over 8 devices)."""
+
+    def __init__(self, *overrides):
+        self.overrides = ("mesh.fsdp=8", "mesh.data=1", *overrides)
+        config = _config(*self.overrides)
+        model = build_model(config)
+        mesh = mesh_lib.make_mesh(config.mesh)
+        rules = partitioning.logical_rules(config.mesh, mesh)
+        self.abstract = abstract_params(model, config)
+        self.shardings = partitioning.tree_shardings(
+            param_logical_axes(model, config), self.abstract, mesh, rules
+        )
+
+    def load(self, **init):
+        config = _config(*self.overrides, *(f"init_from.{k}={v!r}" for k, v in init.items()))
+        return init_from.load(config, self.abstract, self.shardings)
+
+
+def _fresh(target):
+    return jax.tree.map(lambda s: np.full(s.shape, -1.0, s.dtype), target.abstract)
+
+
+def test_init_from_encoder_with_a_resampled_grid(tmp_path):
+    source_config = _config("model.pos_grid=8")
+    saved = random_params(source_config, seed=3)
+    save_checkpoint(
+        tmp_path, 5, {"encoder": saved["encoder"]}, source_config
+    )  # a converted encoder
+
+    target = _Target("model.pos_grid=16")
+    source = target.load(checkpoint=str(tmp_path), parts=("encoder",))
+    assert source.step == 5 and source.resampled == ("encoder/pos_embed",)
+    loaded = source.loaded["encoder/block_00/attn/query/kernel"]
+    assert loaded.sharding == target.shardings["encoder"]["block_00"]["attn"]["query"]["kernel"]
+    params = jax.jit(init_from.merge_fn(source))(_fresh(target), source.loaded)
+
+    np.testing.assert_array_equal(
+        params["encoder"]["block_01"]["mlp"]["fc1"]["kernel"],
+        saved["encoder"]["block_01"]["mlp"]["fc1"]["kernel"],
+    )
+    np.testing.assert_allclose(
+        params["encoder"]["pos_embed"],
+        upsample_grid(saved["encoder"]["pos_embed"], 16),
+        atol=1e-6,
+    )
+    assert params["encoder"]["pos_embed"].shape == (16, 16, 32)
+    assert (np.asarray(params["decoder"]["head_conv1"]["kernel"]) == -1).all()  # stays fresh
+    assert "resampled from 8x8" in source.describe()
+
+
+def test_init_from_names_what_does_not_fit(tmp_path):
+    source_config = _config("model.pos_grid=8")
+    saved = random_params(source_config)
+    save_checkpoint(tmp_path, 1, {"encoder": saved["encoder"]}, source_config)
+    with pytest.raises(CheckpointError, match=r"missing from the checkpoint.*\n.*decoder/"):
+        _Target("model.pos_grid=8").load(checkpoint=str(tmp_path))  # parts=() wants a decoder
+    with pytest.raises(CheckpointError, match=r"encoder/pos_embed: checkpoint \(8, 8, 32\)"):
+        _Target("model.pos_grid=16").load(
+            checkpoint=str(tmp_path), parts=("encoder",), pos_embed="exact"
+        )
+    with pytest.raises(
+        CheckpointError,
+        match=r"(?s)shapes:.*encoder/block_00/mlp/fc1/kernel: checkpoint \(32, 64\)",
+    ):
+        _Target("model.mlp_dim=128").load(checkpoint=str(tmp_path), parts=("encoder",))
+    with pytest.raises(ConfigError, match="'encoders' matches no parameter"):
+        _Target().load(checkpoint=str(tmp_path), parts=("encoders",))
+    with pytest.raises(CheckpointError, match="does not exist"):
+        _Target().load(checkpoint=str(tmp_path / "nowhere"))
+    assert _Target().load(checkpoint="") is None
+
+
+def test_param_logical_axes_are_the_models_names():
+    config = _config()
+    axes = param_logical_axes(build_model(config), config)
+    assert axes["encoder"]["block_00"]["attn"]["query"]["kernel"] == P("embed", "heads", "head_dim")
+    assert axes["decoder"]["head_conv1"]["kernel"] == P(None, None, "conv_in", "conv_out")
