@@ -32,7 +32,7 @@ import sys
 import time
 
 import numpy as np
-from _memory import reset_peak_rss, status_kib
+from _common import reset_peak_rss, status_kib
 
 SPEED_CONFIG = "nbs_tiny"
 MEMORY_OVERRIDES = [

@@ -20,27 +20,9 @@ import subprocess
 import sys
 import time
 
-from _memory import reset_peak_rss, status_kib
+from _common import matmul_flops_per_s, reset_peak_rss, status_kib
 
 SIZES = {"S": "nbs_small", "B": "nbs_base", "L": "nbs_vitl_966x546"}
-
-
-def matmul_flops_per_s(dtype: str, repeats: int = 5) -> float:
-    import jax
-
-    # A transformer-MLP-shaped product: (tokens, D) @ (D, 4D).
-    m, k, n = 5392, 1024, 4096
-    a = jax.random.normal(jax.random.key(0), (m, k), dtype)
-    b = jax.random.normal(jax.random.key(1), (k, n), dtype)
-    f = jax.jit(lambda a, b: a @ b)
-    f(a, b).block_until_ready()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        f(a, b).block_until_ready()
-        times.append(time.perf_counter() - t)
-    times.sort()
-    return 2 * m * k * n / times[len(times) // 2]
 
 
 def child(args: argparse.Namespace) -> None:

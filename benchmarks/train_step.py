@@ -37,6 +37,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import matmul_flops_per_s  # noqa: E402
 
 from nbs_jax.config import load_config  # noqa: E402
 from nbs_jax.model import build_model  # noqa: E402
@@ -48,21 +49,6 @@ from nbs_jax.train.state import TrainState, abstract_params, state_shardings  # 
 from nbs_jax.train.step import make_train_step  # noqa: E402
 
 GB = 1024**3
-
-
-def matmul_flops_per_s(dtype=jnp.float32, repeats: int = 5) -> float:
-    """FLOP/s of a transformer-MLP-shaped product, (tokens, D) @ (D, 4D)."""
-    m, k, n = 5392, 768, 3072
-    a = jax.random.normal(jax.random.key(0), (m, k), dtype)
-    b = jax.random.normal(jax.random.key(1), (k, n), dtype)
-    f = jax.jit(lambda a, b: a @ b)
-    f(a, b).block_until_ready()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        f(a, b).block_until_ready()
-        times.append(time.perf_counter() - t)
-    return 2 * m * k * n / statistics.median(times)
 
 
 class Case:
@@ -124,7 +110,7 @@ def time_case(label: str, name: str, overrides: list[str], repeats: int) -> dict
     compile_s = time.perf_counter() - t0
     analysis = compiled.cost_analysis()
     flops = float((analysis[0] if isinstance(analysis, (list, tuple)) else analysis)["flops"])
-    mm_before = matmul_flops_per_s()
+    mm_before = matmul_flops_per_s(width=768)
     state = case.random_state()
     batch = jax.device_put(case.random_batch(), partitioning.batch_sharding(case.mesh, case.rules))
     state, metrics = compiled(state, batch)  # warm-up
@@ -135,7 +121,7 @@ def time_case(label: str, name: str, overrides: list[str], repeats: int) -> dict
         state, metrics = compiled(state, batch)
         jax.block_until_ready((state, metrics))
         times.append(time.perf_counter() - t)
-    mm_after = matmul_flops_per_s()
+    mm_after = matmul_flops_per_s(width=768)
     step_s = statistics.median(times)
     mm = max(mm_before, mm_after)
     c = case.config
