@@ -1,6 +1,6 @@
 """Train-step cost on this CPU: step time, samples/s and MFU; peak memory of remat.
 
-    python benchmarks/train_step.py [--repeats 3] [--skip-memory]
+    python benchmarks/train_step.py [--repeats 2] [--skip-memory]
 
 Each case runs the real jitted train step of `nbs_jax.train.step` (loss,
 Muon-AdamW, clipping, donation) on one CPU device with a random batch:
@@ -181,7 +181,7 @@ def memory_case(remat: bool) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--skip-memory", action="store_true")
     args = parser.parse_args()
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}, {os.cpu_count()} CPUs")

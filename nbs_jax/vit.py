@@ -176,7 +176,7 @@ class Mlp(nn.Module):
             name="fc1",
         )(x)
         x = nn.gelu(x, approximate=False)  # DINOv2 uses exact GELU
-        x = nn.with_logical_constraint(x, ("batch", "length", "mlp"))
+        x = nn.with_logical_constraint(x, ("batch", "view", "length", "mlp"))
         return nn.Dense(
             width,
             dtype=self.dtype,
