@@ -1,0 +1,88 @@
+"""Two processes x two CPU devices (launch/local_multiprocess.py, gloo) train
+exactly like one process with four devices.
+
+The two-process run uses the hybrid mesh (`mesh.dcn_data=-1`: data parallel
+across processes, FSDP inside each); the one-process run lays the same
+(data=2, fsdp=2) mesh over its four devices. The global batches hold the same
+pairs (the pipeline's stream is sharded per process and reassembled with
+`jax.make_array_from_process_local_data`), so the losses agree up to the
+order of floating-point sums.
+"""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from helpers import TINY_MODEL
+
+from nbs_jax.train.writers import read_jsonl
+
+REPO = Path(__file__).resolve().parent.parent
+STEPS = 5
+OVERRIDES = [
+    *TINY_MODEL,
+    "resolution=(28,56)",
+    "data.train=(('synthetic:1000@seed=5,max_disp=12', 1.0),)",
+    "data.workers=0",
+    "train.batch_size=8",
+    f"train.steps={STEPS}",
+    "train.log_every=1",
+    "optim.warmup_steps=2",
+    f"optim.total_steps={STEPS}",
+    "mesh.fsdp=2",
+    "checkpoint.every=100",
+    "eval.every=0",
+]
+
+
+def _train(workdir, *extra):
+    sets = [a for item in (*OVERRIDES, *extra) for a in ("--set", item)]
+    return [sys.executable, "-m", "nbs_jax", "train", "--config", "train_tiny_cpu",
+            "--workdir", str(workdir), *sets]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_two_processes_match_one_process(tmp_path):
+    multi, single = tmp_path / "multi", tmp_path / "single"
+    launcher = [sys.executable, str(REPO / "launch" / "local_multiprocess.py")]
+    proc = subprocess.run(
+        [
+            *launcher,
+            "--processes",
+            "2",
+            "--devices",
+            "2",
+            "--log-dir",
+            str(tmp_path / "logs"),
+            "--timeout",
+            "900",
+            "--",
+            *_train(multi, "mesh.dcn_data=-1"),
+        ],  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=1000,
+    )
+    logs = "\n".join(p.read_text() for p in sorted((tmp_path / "logs").glob("proc_*.log")))
+    assert proc.returncode == 0, proc.stdout + proc.stderr + logs
+    assert "mesh(data=2, fsdp=2, tensor=1) over 4 devices in 2 process(es)" in logs
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    proc = subprocess.run(_train(single), env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+    a = [r for r in read_jsonl(multi / "metrics.jsonl") if "loss" in r]
+    b = [r for r in read_jsonl(single / "metrics.jsonl") if "loss" in r]
+    assert [r["step"] for r in a] == [r["step"] for r in b] == list(range(1, STEPS + 1))
+    for ra, rb in zip(a, b, strict=True):
+        for key, rel in (("loss", 1e-5), ("gt_disparity_mean", 1e-6), ("grad_norm", 1e-4),
+                         ("param_norm", 1e-5)):  # fmt: skip
+            assert ra[key] == pytest.approx(rb[key], rel=rel), (ra["step"], key)
+    # Both processes wrote their data iterator state into the shared checkpoint.
+    data = multi / "checkpoints" / str(STEPS) / "data"
+    assert sorted(p.name for p in data.glob("process_*.json")) == [
+        "process_0-of-2.json",
+        "process_1-of-2.json",
+    ]
