@@ -193,7 +193,9 @@ def base_config() -> ConfigDict:
     c.data.curriculum.max_disp_start = 0.0  # 0 = off
     c.data.curriculum.steps = 0
 
-    return c
+    # Not type-safe, so a config file may write e.g. a tuple schedule over "nbs";
+    # `--set` overrides are still type-checked by `_coerce`.
+    return ConfigDict(c.to_dict(), type_safe=False)
 
 
 def model_only_config(config: ConfigDict) -> ConfigDict:

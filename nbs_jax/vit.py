@@ -282,12 +282,15 @@ class Encoder(nn.Module):
         x = x + resample_grid(pos, (h, w)).reshape(1, 1, h * w, d).astype(self.dtype)
 
         cls = self.param("cls_token", _logical(nn.initializers.normal(1e-6), ("embed",)), (d,))
-        reg = self.param(
-            "register_tokens",
-            _logical(nn.initializers.normal(1e-6), (None, "embed")),
-            (self.num_registers, d),
-        )
-        prefix = jnp.concatenate([cls[None], reg], axis=0).astype(self.dtype)
+        prefix = cls[None]
+        if self.num_registers:  # no zero-size parameter: orbax cannot save one
+            reg = self.param(
+                "register_tokens",
+                _logical(nn.initializers.normal(1e-6), (None, "embed")),
+                (self.num_registers, d),
+            )
+            prefix = jnp.concatenate([prefix, reg], axis=0)
+        prefix = prefix.astype(self.dtype)
         x = jnp.concatenate([jnp.broadcast_to(prefix, (b, v, *prefix.shape)), x], axis=2)
 
         if self.view_embedding and v > 1:

@@ -224,7 +224,7 @@ def test_no_registers_matches_torch(tmp_path):
     assert (source.num_registers, source.pos_has_cls, source.grid) == (0, True, 37)
     config = s_config("model.num_registers=0")
     params = convert_dinov2(state, config)
-    assert params["register_tokens"].shape == (0, 384)
+    assert "register_tokens" not in params  # no zero-size parameter (orbax refuses one)
     assert max_diff(params, config, ReferenceModel(model, "timm"), SIZES[1]) < TOL
 
 

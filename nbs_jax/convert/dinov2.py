@@ -463,7 +463,7 @@ def _map_tensors(reader: _Reader, source: Dinov2Source, expected: dict) -> dict:
     names = _EMBED_NAMES[source.format]
     width = expected["cls_token"].shape[0]
     patch = expected["patch_embed"]["kernel"].shape[0]
-    num_registers = expected["register_tokens"].shape[0]
+    num_registers = expected["register_tokens"].shape[0] if "register_tokens" in expected else 0
     pos_grid = expected["pos_embed"].shape[0]
     depth = sum(1 for k in expected if k.startswith("block_"))
     params: dict[str, Any] = {}
@@ -494,7 +494,6 @@ def _map_tensors(reader: _Reader, source: Dinov2Source, expected: dict) -> dict:
                 f"{names['reg']}: the file has {source.num_registers} registers, the config "
                 f"none (model.num_registers=0)"
             )
-        params["register_tokens"] = np.zeros((0, width), np.float32)
     reader.drop(names["mask"])  # pretraining-only iBOT mask token, see the module doc
 
     for i in range(depth):

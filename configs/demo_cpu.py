@@ -1,0 +1,92 @@
+"""`nbs demo`: a tiny NBS that learns from scratch on 2 CPU cores in ~15 minutes.
+
+    nbs demo [--workdir DIR] [--minutes M]
+
+Same code paths as a pod run (grain pipeline over the procedural source with
+augmentation, Muon-AdamW with warmup + cosine, the train loop and its orbax
+checkpoints, the eval runner, the Predictor); only the sizes are ours. Every
+value below is our choice for learning fast on a CPU, not the paper's:
+
+- Resolution 64x128 with 8-px patches: 8 x 16 = 128 tokens per view, 256 in
+  the joint layers, so a step at batch 8 takes ~0.4 s on 2 cores. The paper's
+  14-px patch at this size would leave 4 x 9 tokens, too coarse to place an
+  edge.
+- Width 128, 6 blocks, 4 heads of 32: ~1.2 M encoder parameters, enough to
+  fit the procedural scenes; deeper models do not learn faster per minute here.
+- Schedule (1, 3, 5): global attention from the second block on, alternating
+  with local, instead of the paper's 7 local blocks first. Matching needs
+  cross-view attention, and a model without DINOv2 features has nothing to
+  gain from a long per-image stem.
+- LayerScale starts at 1.0, not DINOv2's 1e-5: from scratch, blocks that
+  start switched off only delay learning.
+- One register token (the paper's 4 are for a 24-layer model).
+- DPT decoder with 16 features (the paper's 256 would cost more than the
+  encoder at this size; its full-resolution convolutions dominate the CPU
+  step) and the encoder's blocks 1, 3, 4, 5 as its four inputs.
+- The output is sigmoid * W with the paper's start at 5 % of W (6.4 px here,
+  the training mean is 4.9 px).
+- Disparities in [1, 16] px (`max_disp=16`), i.e. up to two patches. No
+  disparity curriculum (`data.curriculum`): starting at 4 px did not speed up
+  learning in our runs, and a growing cap makes the training loss rise while
+  the model improves.
+- Muon-AdamW at peak LR 3e-3 (20x the paper's: small model, small batch) with
+  a short warmup, cosine to 10% of peak, no weight decay (the run is too short
+  to overfit).
+- Augmentation as in the paper, except the right-image eraser boxes, scaled
+  down to the small images (the paper's 50-100 px would cover them).
+
+The `demo` section is read by `nbs_jax.demo` only: `minutes` is the budget the
+step count above was sized for (on 2 CPU cores). `--minutes M` rescales every
+length (steps, warmup, curriculum, checkpoint and eval intervals) by M / 15.
+"""
+
+from nbs_jax.config import ConfigDict, base_config
+from nbs_jax.data import mixtures
+
+H, W = 64, 128
+MAX_DISP = 16
+
+
+def get_config() -> ConfigDict:
+    c = base_config()
+    c.name = "demo_cpu"
+    c.resolution = (H, W)
+
+    c.model.size = "test"  # overridden by the explicit sizes below
+    c.model.width, c.model.depth, c.model.num_heads, c.model.mlp_dim = 128, 6, 4, 256
+    c.model.patch_size = 8
+    c.model.pos_grid = 16  # the 8 x 16 token grid, resampled as usual
+    c.model.num_registers = 1
+    c.model.layerscale_init = 1.0
+    c.model.attention_schedule = (1, 3, 5)
+    c.model.decoder.features = 16
+    c.model.decoder.out_channels = (32, 64, 96, 128)
+    c.model.decoder.layers = (1, 3, 4, 5)
+
+    c.optim.peak_lr = 3e-3
+    c.optim.warmup_steps = 50
+    c.optim.total_steps = 1800
+    c.optim.end_lr_ratio = 0.1
+    c.optim.weight_decay = 0.0
+
+    c.data.train = mixtures.synthetic(1_000_000, seed=0, max_disp=MAX_DISP)
+    c.data.workers = 1  # one grain worker renders and augments beside the trainer
+    c.data.shuffle_window = 1000
+    c.data.augment.eraser_size = (8, 24)
+
+    c.train.steps = 1800
+    c.train.batch_size = 8
+    c.train.log_every = 25
+    c.train.tensorboard = True
+
+    c.checkpoint.every = 300
+    c.checkpoint.keep = 2
+
+    c.eval.every = 600
+    c.eval.samples = 64
+    c.eval.batch_size = 16
+    c.eval.data = f"synthetic:64@seed={c.eval.seed},h={H},w={W},max_disp={MAX_DISP}"
+
+    c.demo = ConfigDict()
+    c.demo.minutes = 15.0
+    return c
