@@ -1,4 +1,4 @@
-"""`nbs demo`: a tiny NBS that learns from scratch on 2 CPU cores in ~15 minutes.
+"""`nbs demo`: a tiny NBS trained from scratch on 2 CPU cores in ~15 minutes.
 
     nbs demo [--workdir DIR] [--minutes M]
 
@@ -11,8 +11,8 @@ value below is our choice for learning fast on a CPU, not the paper's:
   the joint layers, so a step at batch 8 takes ~0.4 s on 2 cores. The paper's
   14-px patch at this size would leave 4 x 9 tokens, too coarse to place an
   edge.
-- Width 128, 6 blocks, 4 heads of 32: ~1.2 M encoder parameters, enough to
-  fit the procedural scenes; deeper models do not learn faster per minute here.
+- Width 128, 6 blocks, 4 heads of 32: 0.85 M encoder parameters (1.16 M with
+  the decoder), small enough for ~1800 steps in the budget.
 - Schedule (1, 3, 5): global attention from the second block on, alternating
   with local, instead of the paper's 7 local blocks first. Matching needs
   cross-view attention, and a model without DINOv2 features has nothing to
@@ -34,6 +34,26 @@ value below is our choice for learning fast on a CPU, not the paper's:
   to overfit).
 - Augmentation as in the paper, except the right-image eraser boxes, scaled
   down to the small images (the paper's 50-100 px would cover them).
+
+What it reaches, and what limits it (measured; see the README): after 15
+minutes the held-out EPE is 0.93 x the constant baseline's, far from the
+0.5 x target. The model learns monocular cues, not yet cross-view matching.
+At init, perturbing one right-view patch changes the left tokens after the
+first global block by ~9e-5 whether or not they sit at that patch's position
+(perturbing a left patch changes its own token by 0.76). The attention is
+uniform over the 258 tokens and DINOv2's 0.02-std value and output
+projections are small, so the signal that would teach routing is tiny. In
+scratch runs, copying the right image's brightness into the output at the
+same position was not learned in 150 steps, while copying the left image's
+brightness was (EPE 0.6 after 60 steps). Scaling the blocks' attention
+kernels by 4 made the right-copy task learnable (EPE 2.6 -> 1.9 in 150
+steps), but not stereo matching within 400 steps. Also tried, for 300-600
+steps each, without a gain over the constant-like plateau:
+- a sin-cos PE init, tied or view-reflected q/k inits;
+- an all-global schedule;
+- a 4-px disparity curriculum;
+- batch 32;
+- peak LRs 2e-3 to 6e-3.
 
 The `demo` section is read by `nbs_jax.demo` only: `minutes` is the budget the
 step count above was sized for (on 2 CPU cores). `--minutes M` rescales every

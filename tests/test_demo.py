@@ -68,13 +68,17 @@ def test_demo_trains_evaluates_and_leaves_a_usable_checkpoint(tmp_path):
     workdir loads in the Predictor."""
     from nbs_jax.inference import Predictor
 
-    result = demo.run(tmp_path, 2.0, progress=False, echo=lambda _: None)
+    # A record every 5 steps: the means over the first and last 50 steps are
+    # steady enough to compare (one 25-step record is noisy at batch 8).
+    result = demo.run(
+        tmp_path, 2.0, overrides=["train.log_every=5"], progress=False, echo=lambda _: None
+    )
     assert result.finished
 
     records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     losses = [r["loss"] for r in records if "loss" in r]
-    assert len(losses) >= 4
-    assert np.mean(losses[-2:]) < np.mean(losses[:2])
+    assert len(losses) >= 40
+    assert np.mean(losses[-10:]) < np.mean(losses[:10])
 
     results = json.loads((tmp_path / "results.json").read_text())
     for row in demo.ROWS:

@@ -82,8 +82,11 @@ class MetricWriter:
             shown = sorted(clean)
         line = f"step {step}/{self.total_steps} " + " ".join(f"{k} {_fmt(clean[k])}" for k in shown)
         self.print(line)
-        if self._bar is not None and "loss" in clean:
-            self._bar.set_postfix(loss=f"{clean['loss']:.4g}", refresh=False)
+        if self._bar is not None and "loss" in clean:  # tqdm itself shows the ETA
+            postfix = {"loss": f"{clean['loss']:.4g}"}
+            if "samples_per_s" in clean:
+                postfix["samples/s"] = f"{clean['samples_per_s']:.1f}"
+            self._bar.set_postfix(postfix, refresh=False)
 
     def advance(self, steps: int = 1) -> None:
         if self._bar is not None:
