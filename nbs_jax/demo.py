@@ -273,12 +273,20 @@ def evaluate_rows(
     constant = mean_training_disparity(config)
     sgbm = SGBMParams.for_range(*disparity_range)
 
+    matches: dict[str, np.ndarray] = {}  # scene -> SGBM output with its holes
+
+    def raw_sgbm(sample: Mapping[str, Any]) -> np.ndarray:
+        # Three consumers (filled, holes as errors, density), one match per pair.
+        scene = sample["meta"]["scene"]
+        if scene not in matches:
+            matches[scene] = sgbm_disparity(sample["left"], sample["right"], sgbm)
+        return matches[scene]
+
     predictors = {
         "model": lambda s: predictor(s["left"], s["right"]).disparity,
         "constant": lambda s: np.full(s["disparity"].shape, constant, np.float32),
-        "sgbm": lambda s: fill_background(sgbm_disparity(s["left"], s["right"], sgbm)),
+        "sgbm": lambda s: fill_background(raw_sgbm(s)),
     }
-    raw_sgbm = lambda s: sgbm_disparity(s["left"], s["right"], sgbm)  # noqa: E731
     labels = {
         "model": f"checkpoint:{workdir}",
         "constant": f"constant:{constant:.4f}",
