@@ -1,5 +1,7 @@
 """Shared test helpers (importable from any test module as `helpers`)."""
 
+import sys
+
 import flax.linen as nn
 import jax
 import numpy as np
@@ -13,6 +15,13 @@ TINY_MODEL = [
     "model.decoder.features=16",
     "model.decoder.out_channels=(8,16,16,32)",
 ]
+
+
+def train_command(workdir, overrides):
+    """`nbs train` on the tiny CPU config in a subprocess, with `--set` overrides."""
+    sets = [a for item in overrides for a in ("--set", item)]
+    return [sys.executable, "-m", "nbs_jax", "train", "--config", "train_tiny_cpu",
+            "--workdir", str(workdir), *sets]  # fmt: skip
 
 
 def random_params(config, seed=0):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import TINY_MODEL
+from helpers import TINY_MODEL, train_command
 
 from nbs_jax.checkpoint import load_checkpoint
 from nbs_jax.train.writers import read_jsonl
@@ -42,9 +42,7 @@ OVERRIDES = [
 
 
 def _command(workdir, *extra):
-    sets = [a for item in (*OVERRIDES, *extra) for a in ("--set", item)]
-    return [sys.executable, "-m", "nbs_jax", "train", "--config", "train_tiny_cpu",
-            "--workdir", str(workdir), *sets]  # fmt: skip
+    return train_command(workdir, [*OVERRIDES, *extra])
 
 
 def _env():

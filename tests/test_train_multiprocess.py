@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from helpers import TINY_MODEL
+from helpers import TINY_MODEL, train_command
 
 from nbs_jax.train.writers import read_jsonl
 
@@ -38,9 +38,7 @@ OVERRIDES = [
 
 
 def _train(workdir, *extra):
-    sets = [a for item in (*OVERRIDES, *extra) for a in ("--set", item)]
-    return [sys.executable, "-m", "nbs_jax", "train", "--config", "train_tiny_cpu",
-            "--workdir", str(workdir), *sets]  # fmt: skip
+    return train_command(workdir, [*OVERRIDES, *extra])
 
 
 @pytest.mark.slow

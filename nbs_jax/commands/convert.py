@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nbs_jax.commands import add_overrides
 from nbs_jax.config import load_config, parse_resolution
 from nbs_jax.errors import InputError
 
@@ -31,13 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("dinov2", help="DINOv2 ViT-S/B/L, with or without registers")
     p.add_argument("--src", required=True, help=".pth/.pt/.bin (via torch) or .safetensors file")
     p.add_argument("--config", required=True, help="config file or name in configs/")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config value (repeatable)",
-    )
+    add_overrides(p)
     p.add_argument("--out", required=True, help="output directory (a workdir)")
     p.add_argument(
         "--format",
@@ -73,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         save_encoder_checkpoint,
     )
 
-    config = load_config(args.config, args.set)
+    config = load_config(args.config, args.overrides)
     out_step = Path(args.out).expanduser() / "checkpoints" / "0"
     if out_step.exists():
         raise InputError(f"{out_step} already exists; choose another --out or remove it")

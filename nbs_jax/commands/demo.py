@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import argparse
 
+from nbs_jax.commands import add_overrides
+
 HELP = "train a tiny NBS on CPU (~15 min), evaluate it against a constant and SGBM baseline"
 
 
@@ -31,14 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--config", default="demo_cpu", metavar="FILE", help="config (default: demo_cpu)"
     )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config value, e.g. --set data.workers=0 (repeatable)",
-    )
+    add_overrides(parser, "data.workers=0")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from nbs_jax.commands import add_overrides
 from nbs_jax.config import load_config
 
 HELP = "print the parameter count, forward FLOPs and token count of a config"
@@ -12,20 +13,14 @@ HELP = "print the parameter count, forward FLOPs and token count of a config"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, help="config file or name in configs/")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config value (repeatable)",
-    )
+    add_overrides(parser)
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def run(args: argparse.Namespace) -> int:
     from nbs_jax.cost import forward_cost
 
-    config = load_config(args.config, args.set)
+    config = load_config(args.config, args.overrides)
     cost = forward_cost(config)
     info = {
         "config": config.name,

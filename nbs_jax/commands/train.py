@@ -10,20 +10,15 @@ from __future__ import annotations
 
 import argparse
 
+from nbs_jax.commands import add_overrides
+
 HELP = "train a model (resumes automatically from the workdir's latest checkpoint)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, help="config file (configs/*.py) or name")
     parser.add_argument("--workdir", required=True, help="checkpoints, metrics.jsonl, tensorboard/")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config value (repeatable), e.g. --set train.batch_size=64",
-    )
+    add_overrides(parser, "train.batch_size=64")
     dist = parser.add_argument_group(
         "multi-process",
         "unset values come from NBS_* environment variables, else JAX's auto-detection",
