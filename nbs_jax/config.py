@@ -66,6 +66,12 @@ def base_config() -> ConfigDict:
     c.model.decoder.layers = ()  # 0-based encoder layers; () = default for the size
     # Initial normalised disparity; sigmoid(0) * W would start at W/2.
     c.model.decoder.init_disparity = 0.05
+    # "positive": the paper's W * sigmoid(.), disparity in (0, W). "signed":
+    # (1 + a) W sigmoid(.) - a W, in (-a W, W) with a = negative_range, for
+    # verged rigs, crops and shifted principal points (losses and metrics then
+    # count negative ground truth as valid). Same parameters either way.
+    c.model.decoder.output = "positive"
+    c.model.decoder.negative_range = 0.25  # a; read only by "signed"
 
     c.loss = ConfigDict()
     c.loss.gm_weight = 1.0  # paper: plain sum of L1 and gradient matching

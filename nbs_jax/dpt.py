@@ -5,6 +5,9 @@ resize to strides 4, 8, 16, 32 of the patch grid's x4, x2, x1, x0.5) ->
 3x3 projection to `features` -> fusion blocks from coarse to fine -> head.
 The head ends in a sigmoid: the network predicts disparity normalised by the
 image width, so the representation does not depend on the input resolution.
+`output="positive"` returns sigmoid(x) in (0, 1), the paper's; `"signed"`
+returns (1 + a) sigmoid(x) - a in (-a, 1), a = `negative_range`, for rigs
+whose disparities can be negative. Both have the same parameters.
 
 Bilinear resizes use half-pixel centres (as jax.image.resize) where the torch
 reference uses align_corners=True; the decoder is trained from scratch, so
@@ -19,6 +22,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from nbs_jax.errors import ConfigError
+
+OUTPUTS = ("positive", "signed")
 
 
 def _conv(features: int, kernel: int, dtype, name: str, stride: int = 1, bias: bool = True):
@@ -93,12 +100,20 @@ class DPT(nn.Module):
     out_channels: Sequence[int] = (128, 256, 512, 1024)
     patch_size: int = 14
     init_disparity: float = 0.05
+    output: str = "positive"  # one of OUTPUTS
+    negative_range: float = 0.25  # a of "signed"
     dtype: jnp.dtype = jnp.float32
+
+    def _signed_range(self) -> float:
+        """a: the normalised output lies in (-a, 1); 0 for "positive"."""
+        return float(self.negative_range) if self.output == "signed" else 0.0
 
     @nn.compact
     def __call__(self, tokens: Sequence[jax.Array], grid: tuple[int, int]) -> jax.Array:
         """tokens: four (B, h*w, D) patch-token maps. Returns normalised disparity
-        (B, h*p, w*p) in (0, 1), in float32."""
+        (B, h*p, w*p) in (0, 1) ("positive") or (-a, 1) ("signed"), in float32."""
+        if self.output not in OUTPUTS:
+            raise ConfigError(f"model.decoder.output must be one of {OUTPUTS}, got {self.output!r}")
         h, w = grid
         feats = []
         for i, (t, ch) in enumerate(zip(tokens, self.out_channels, strict=True)):
@@ -132,7 +147,11 @@ class DPT(nn.Module):
         x = _resize(x, (h * self.patch_size, w * self.patch_size))
         x = nn.relu(_conv(32, 3, self.dtype, "head_conv2")(x))
         # Start near `init_disparity` * W: sigmoid(0) * W = W/2 would be a poor start.
-        logit = float(np.log(self.init_disparity / (1 - self.init_disparity)))
+        # Signed: (1 + a) s - a = init at s = (init + a) / (1 + a); with a = 0
+        # this is init itself, so "positive" keeps the paper's bias exactly.
+        a = self._signed_range()
+        start = (self.init_disparity + a) / (1 + a)
+        logit = float(np.log(start / (1 - start)))
         x = nn.Conv(
             1,
             (1, 1),
@@ -143,4 +162,7 @@ class DPT(nn.Module):
             bias_init=nn.with_logical_partitioning(nn.initializers.constant(logit), ("conv_out",)),
             name="head_conv3",
         )(x)
-        return jax.nn.sigmoid(x[..., 0].astype(jnp.float32))
+        normalised = jax.nn.sigmoid(x[..., 0].astype(jnp.float32))
+        if self.output == "signed":
+            normalised = (1 + a) * normalised - a
+        return normalised

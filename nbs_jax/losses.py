@@ -8,7 +8,10 @@ where M_i = 1(gt_i > 0), and L_gm is the MegaDepth/MiDaS gradient matching
 term: the l1 norm of the x/y finite differences of D = pred - gt, over pixel
 pairs whose two pixels are both valid, at K scales, normalised by the valid
 count. Here a pixel is valid where gt is finite, > 0 and inside the optional
-`valid` mask, so datasets may store inf/nan/0 in their holes.
+`valid` mask, so datasets may store inf/nan/0 in their holes. With
+`signed=True` (a model with `model.decoder.output="signed"`) the sign test is
+dropped: negative gt is supervised, and holes must be marked by `valid` or by
+a non-finite value.
 
 Conventions (these are choices; the paper's formulas are per image):
 - Scales follow MiDaS' reference `GradientLoss`: scale k takes every 2^k-th
@@ -38,9 +41,10 @@ from nbs_jax.errors import ConfigError, InputError
 REDUCTIONS = ("per_image", "pooled")
 
 
-def valid_mask(gt: jax.Array, valid: jax.Array | None = None) -> jax.Array:
-    """Pixels that carry supervision: finite, positive gt inside `valid`."""
-    mask = jnp.isfinite(gt) & (gt > 0)
+def valid_mask(gt: jax.Array, valid: jax.Array | None = None, signed: bool = False) -> jax.Array:
+    """Pixels that carry supervision: finite, positive (any sign if `signed`) gt
+    inside `valid`."""
+    mask = jnp.isfinite(gt) if signed else jnp.isfinite(gt) & (gt > 0)
     if valid is not None:
         mask &= valid.astype(bool)
     return mask
@@ -95,11 +99,12 @@ def l1_loss(
     valid: jax.Array | None = None,
     *,
     reduction: str = "per_image",
+    signed: bool = False,
 ) -> jax.Array:
     """Masked mean of |pred - gt| over valid pixels; pred, gt (B, H, W)."""
     _check(pred, gt, valid)
     _check_reduction(reduction)
-    mask = valid_mask(gt, valid)
+    mask = valid_mask(gt, valid, signed)
     diff = _masked_difference(pred, gt, mask)
     sums = jnp.sum(jnp.abs(diff), axis=(1, 2))
     counts = jnp.sum(mask, axis=(1, 2))
@@ -123,13 +128,14 @@ def gradient_matching_loss(
     *,
     scales: int = 4,
     reduction: str = "per_image",
+    signed: bool = False,
 ) -> jax.Array:
     """Multi-scale gradient matching of D = pred - gt (MiDaS `GradientLoss`)."""
     _check(pred, gt, valid)
     _check_reduction(reduction)
     if scales < 1:
         raise ConfigError(f"loss.gm_scales must be >= 1, got {scales}")
-    mask = valid_mask(gt, valid)
+    mask = valid_mask(gt, valid, signed)
     diff = _masked_difference(pred, gt, mask)
     full_res_counts = jnp.sum(mask, axis=(1, 2))
     per_image = jnp.zeros(pred.shape[:1], diff.dtype)
@@ -155,8 +161,11 @@ def total_loss(
     gt: jax.Array,
     valid: jax.Array | None = None,
     loss_config: Mapping[str, Any] | None = None,
+    *,
+    signed: bool = False,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """L1 + gm_weight * GM, configured by `config.loss`; returns (loss, terms).
+    `signed` supervises negative gt too (`nbs_jax.model.is_signed`).
 
     The terms dict holds `l1`, `gm`, `loss` and `valid_fraction` (the share of
     supervised pixels in the batch) as scalars for logging.
@@ -164,11 +173,13 @@ def total_loss(
     gm_weight = float(_get(loss_config, "gm_weight", 1.0))
     gm_scales = int(_get(loss_config, "gm_scales", 4))
     reduction = str(_get(loss_config, "reduction", "per_image"))
-    l1 = l1_loss(pred, gt, valid, reduction=reduction)
+    l1 = l1_loss(pred, gt, valid, reduction=reduction, signed=signed)
     if gm_weight != 0.0:
-        gm = gradient_matching_loss(pred, gt, valid, scales=gm_scales, reduction=reduction)
+        gm = gradient_matching_loss(
+            pred, gt, valid, scales=gm_scales, reduction=reduction, signed=signed
+        )
     else:  # skip the work, keep the log key
         gm = jnp.zeros((), l1.dtype)
     loss = l1 + gm_weight * gm
-    valid_fraction = jnp.mean(valid_mask(gt, valid).astype(l1.dtype))
+    valid_fraction = jnp.mean(valid_mask(gt, valid, signed).astype(l1.dtype))
     return loss, {"loss": loss, "l1": l1, "gm": gm, "valid_fraction": valid_fraction}

@@ -23,10 +23,13 @@ official evaluators):
 
 Pixels. "all" = valid ground truth: the dataset's `valid` mask AND gt finite
 AND gt > 0. "noc" = all AND the non-occluded mask, where the dataset has one.
+With `signed=True` (scoring a `model.decoder.output="signed"` model) the
+sign test is dropped, so negative ground truth is scored too.
 
 Disparity metrics, on err = |pred - gt| in pixels: EPE = mean err, RMS =
 sqrt(mean err^2), bad@X = % of pixels with err > X for X in 0.5, 1, 2, 4,
-D1 = % with err > 3 AND err > 0.05 * gt (KITTI's definition).
+D1 = % with err > 3 AND err > 0.05 * |gt| (KITTI's definition; the absolute
+value only matters for negative gt).
 
 Non-finite predictions (`nonfinite=`):
 - "error" (default): a non-finite prediction is an infinite error. It is bad
@@ -98,20 +101,27 @@ def _check_shapes(pred: np.ndarray, gt: np.ndarray, *masks: np.ndarray | None) -
             raise InputError(f"mask shape {m.shape} does not match ground truth {gt.shape}")
 
 
-def valid_gt(gt: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
-    """Pixels with ground truth: finite, > 0, inside the dataset's valid mask."""
+def valid_gt(
+    gt: np.ndarray, valid: np.ndarray | None = None, *, signed: bool = False
+) -> np.ndarray:
+    """Pixels with ground truth: finite, > 0 (any sign if `signed`), inside the
+    dataset's valid mask."""
     with np.errstate(invalid="ignore"):
-        mask = np.isfinite(gt) & (gt > 0)
+        mask = np.isfinite(gt) if signed else np.isfinite(gt) & (gt > 0)
     if valid is not None:
         mask &= np.asarray(valid, bool)
     return mask
 
 
 def region_masks(
-    gt: np.ndarray, valid: np.ndarray | None = None, nocc: np.ndarray | None = None
+    gt: np.ndarray,
+    valid: np.ndarray | None = None,
+    nocc: np.ndarray | None = None,
+    *,
+    signed: bool = False,
 ) -> dict[str, np.ndarray | None]:
     """{"all": valid gt, "noc": valid gt & non-occluded, or None without a mask}."""
-    everything = valid_gt(gt, valid)
+    everything = valid_gt(gt, valid, signed=signed)
     return {"all": everything, "noc": None if nocc is None else everything & np.asarray(nocc, bool)}
 
 
@@ -144,7 +154,7 @@ def disparity_sums(
         "count": float(err.size),
         "abs_err": float(err.sum()),
         "sq_err": float(np.square(err).sum()),
-        "d1": float(((err > D1_ABS) & (err > D1_REL * g)).sum()),
+        "d1": float(((err > D1_ABS) & (err > D1_REL * np.abs(g))).sum()),
     }
     for key, t in zip(BAD_KEYS, THRESHOLDS, strict=True):
         sums[key] = float((err > t).sum())
@@ -158,9 +168,10 @@ def stereo_sums(
     nocc: np.ndarray | None = None,
     *,
     nonfinite: str = "error",
+    signed: bool = False,
 ) -> dict[str, Sums | None]:
     """{"all": sums, "noc": sums or None} for one image."""
-    regions = region_masks(np.asarray(gt), valid, nocc)
+    regions = region_masks(np.asarray(gt), valid, nocc, signed=signed)
     return {
         name: None if region is None else disparity_sums(pred, gt, region, nonfinite=nonfinite)
         for name, region in regions.items()
@@ -352,6 +363,8 @@ def batch_metrics_jax(
     gt: jax.Array,
     valid: jax.Array | None = None,
     nocc: jax.Array | None = None,
+    *,
+    signed: bool = False,
 ) -> dict[str, dict[str, jax.Array]]:
     """Jit-able per-image disparity sums for a batch (B, H, W), "error" convention.
 
@@ -361,7 +374,7 @@ def batch_metrics_jax(
     """
     gt = gt.astype(jnp.float32)
     pred = pred.astype(jnp.float32)
-    everything = jnp.isfinite(gt) & (gt > 0)
+    everything = jnp.isfinite(gt) if signed else jnp.isfinite(gt) & (gt > 0)
     if valid is not None:
         everything &= valid.astype(bool)
     regions = {"all": everything}
@@ -383,7 +396,7 @@ def batch_metrics_jax(
             "count": count,
             "abs_err": total(err),
             "sq_err": total(jnp.square(err)),
-            "d1": total(((err > D1_ABS) & (err > D1_REL * safe_gt)).astype(jnp.float32)),
+            "d1": total(((err > D1_ABS) & (err > D1_REL * jnp.abs(safe_gt))).astype(jnp.float32)),
         }
         for key, t in zip(BAD_KEYS, THRESHOLDS, strict=True):
             sums[key] = total((err > t).astype(jnp.float32))

@@ -2,6 +2,9 @@
 
     disparity = W * sigmoid(DPT(encoder(left, right)[left tokens]))
 
+(with `model.decoder.output="signed"`, W * ((1 + a) sigmoid(.) - a), which
+reaches down to -a W; see nbs_jax.dpt).
+
 There is no cost volume, no 3D convolution and no iterative refinement. A
 monocular run passes a zero right image; nothing is special-cased for it.
 """
@@ -15,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from nbs_jax.config import ConfigDict
-from nbs_jax.dpt import DPT
+from nbs_jax.dpt import DPT, OUTPUTS
 from nbs_jax.errors import ConfigError, InputError
 from nbs_jax.vit import VIT_SIZES, Encoder, ViTSize, default_decoder_layers, global_layers
 
@@ -86,6 +89,30 @@ def build_encoder(model_config: ConfigDict, **overrides: Any) -> Encoder:
     return Encoder(**kwargs)
 
 
+def decoder_output(decoder_config: ConfigDict) -> dict[str, Any]:
+    """The DPT's `output` and `negative_range`, checked. Configs saved before
+    signed outputs existed lack the keys and get the paper's positive head."""
+    output = decoder_config.get("output", "positive")
+    a = float(decoder_config.get("negative_range", 0.25))
+    if output not in OUTPUTS:
+        raise ConfigError(f"model.decoder.output must be one of {OUTPUTS}, got {output!r}")
+    if output == "signed" and not a > 0:
+        raise ConfigError(f"model.decoder.negative_range must be > 0 for 'signed', got {a}")
+    low = -a if output == "signed" else 0.0
+    if not low < decoder_config.init_disparity < 1:
+        raise ConfigError(
+            f"model.decoder.init_disparity must lie in ({low:g}, 1) for output {output!r}, "
+            f"got {decoder_config.init_disparity}"
+        )
+    return {"output": output, "negative_range": a}
+
+
+def is_signed(config: ConfigDict) -> bool:
+    """Whether the model of `config` predicts signed disparity: then losses and
+    metrics supervise and score negative ground truth too."""
+    return config.model.decoder.get("output", "positive") == "signed"
+
+
 def build_model(config: ConfigDict, **overrides: Any) -> NBS:
     """The model of `config`. `overrides` replace encoder fields at build time
     (e.g. attention="blocked" or dtype=jnp.bfloat16 for inference)."""
@@ -104,6 +131,7 @@ def build_model(config: ConfigDict, **overrides: Any) -> NBS:
         out_channels=tuple(dec.out_channels),
         patch_size=m.patch_size,
         init_disparity=dec.init_disparity,
+        **decoder_output(dec),
         dtype=encoder.dtype,
     )
     return NBS(encoder=encoder, decoder=decoder, decoder_layers=layers)

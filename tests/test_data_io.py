@@ -98,6 +98,29 @@ def test_png16_roundtrip_and_8bit_rejected(tmp_path):
         io.read_png16(tmp_path / "e.png")
 
 
+def test_pfm_keeps_negative_disparities(tmp_path):
+    values = np.array([[-12.5, -0.25, 0.0], [3.75, np.inf, -1e-3]], np.float32)
+    io.write_pfm(tmp_path / "d.pfm", values)
+    np.testing.assert_array_equal(io.read_pfm(tmp_path / "d.pfm"), values)
+
+
+def test_disp16_is_kitti_format_and_offset_encodes_negatives(tmp_path):
+    d = np.array([[0.0, 1 / 1024, 3.5, 300.0], [-2.0, 10.0, np.nan, 7.25]], np.float32)
+    valid = np.array([[True, True, True, True], [False, True, True, True]])
+    # Offset 0 is KITTI's code: round(d * 256), 0 = invalid; valid values round
+    # to at least 1 and saturate at 65535 (300 px).
+    code = io.encode_disp16(d, valid)
+    np.testing.assert_array_equal(code, [[1, 1, 896, 65535], [0, 2560, 0, 1856]])
+    with pytest.raises(DataError, match=r"-2.000 px is below -offset.*at least 2 px.*PFM"):
+        io.encode_disp16(d, np.isfinite(d), name="x.png")
+    io.write_disp16(tmp_path / "d.png", d, np.isfinite(d), offset=2.5)
+    decoded, ok = io.read_disp16(tmp_path / "d.png", offset=2.5)
+    np.testing.assert_array_equal(ok, np.isfinite(d))
+    stored = ok & (d < 200)
+    np.testing.assert_allclose(decoded[stored], d[stored], atol=1 / 512)
+    assert decoded[0, 3] == pytest.approx(65535 / 256 - 2.5)  # saturated
+
+
 def test_exr_roundtrip(tmp_path):
     values = np.random.default_rng(0).random((3, 5), dtype=np.float32) * 100
     io.write_exr(tmp_path / "d.exr", values)

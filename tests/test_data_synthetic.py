@@ -135,3 +135,34 @@ def test_open_source_synthetic():
     src = open_source("synthetic:3@seed=9,h=30,w=40")
     assert isinstance(src, SyntheticStereo) and len(src) == 3
     check_sample(src[0])
+
+
+def test_shifted_principal_point_gives_negative_disparities():
+    plain = SyntheticStereo(length=4, seed=7, height=48, width=80, min_disp=1, max_disp=12,
+                            photometric=False)  # fmt: skip
+    shifted = SyntheticStereo.from_spec("4@seed=7,h=48,w=80,min_disp=1,max_disp=12,"
+                                        "photometric=0,disp_offset=6")  # fmt: skip
+    assert shifted.disp_offset == 6
+    fractions = []
+    for i in range(len(shifted)):
+        s = shifted[i]
+        assert s["left"].shape == (48, 80, 3) and s["disparity"].shape == (48, 80)
+        d = s["disparity"]
+        assert 1 - 6 - 1e-3 <= d.min() and d.max() <= 12 - 6 + 1e-3
+        fractions.append((d < 0).mean())
+        # Still a consistent pair: right(x - d) = left(x) where visible.
+        err = reprojection_error(s)
+        assert err.mean() < 4 and reprojection_error(s, d + 0.5).mean() > 1.3 * err.mean()
+        # Depth does not change: doffs carries the offset.
+        c = s["calib"]
+        assert c["doffs"] == 6 and (d + c["doffs"] > 0).all()
+        # The right view's disparity drops by the same offset.
+        x = np.arange(80)[None] - d
+        inside = s["nocc"] & (x >= 0)
+        dr = np.take_along_axis(s["disparity_right"], np.clip(np.round(x), 0, 79).astype(int), 1)
+        assert np.median(np.abs(dr - d)[inside]) < 0.1
+    assert np.mean(fractions) > 0.3
+    # The unshifted scene of the same seed stays positive.
+    assert min(plain[i]["disparity"].min() for i in range(len(plain))) >= 1 - 1e-3
+    with pytest.raises(ConfigError, match="disp_offset must be >= 0"):
+        SyntheticStereo(disp_offset=-1)

@@ -13,6 +13,17 @@ file name in two folders. Each pair writes, under OUT,
     <name>_color.png      turbo colour view
     <name>_depth.npy      depth in metres (inf = invalid)         with calibration
     <name>.ply            coloured point cloud (metres)           with calibration
+
+With `--stereo-calib` (an unrectified rig, see nbs_jax.inference.rectify) the
+pair is rectified first; everything of the rectified left view is written as
+`<name>_rect*` (`_rect.pfm`, `_rect_disp16.png`, `_rect_color.png`,
+`_rect_depth.npy`, `_rect.ply`, `_rect_left.png`, `_rect_right.png`), and,
+pixel-aligned with the original left image,
+
+    <name>_depth.npy      depth in the original left camera, T's unit (inf = invalid)
+    <name>_points.npy     (H, W, 3) points in the original left camera (NaN = invalid)
+    <name>.ply            those points, coloured by the original left image
+    rectification_<W>x<H>.json   R1, R2, P1, P2, Q, alpha and the calibration
 """
 
 from __future__ import annotations
@@ -232,6 +243,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     calib.add_argument("--cy", type=float)
     calib.add_argument("--max-depth", type=float, help="drop farther points from the PLY")
     calib.add_argument("--ascii-ply", action="store_true", help="write text PLY, not binary")
+    calib.add_argument(
+        "--disp16-offset",
+        type=float,
+        help="store round((d + OFFSET) * 256) in <name>_disp16.png so negative disparities fit "
+        "(default 0, KITTI's format; a pair with negative values then gets no disp16, only PFM)",
+    )
+    rig = parser.add_argument_group("unrectified input (rectify, predict, map back)")
+    rig.add_argument(
+        "--stereo-calib",
+        nargs="+",
+        metavar="FILE",
+        help="two-camera calibration: OpenCV YAML/XML/JSON (K1 D1 K2 D2 R T), OpenCV's "
+        "intrinsics.yml + extrinsics.yml, ROS camera_info left.yaml right.yaml (or one file "
+        "with left/right), or a Kalibr camchain",
+    )
+    rig.add_argument(
+        "--rectify-alpha",
+        type=float,
+        default=0.0,
+        help="cv2.stereoRectify alpha in [0, 1]: 0 (default) keeps only valid pixels, "
+        "1 keeps every source pixel",
+    )
+
 
 
 def _calibration(args: argparse.Namespace) -> Callable[[PairFiles], CalibLike]:
@@ -261,8 +295,7 @@ def _write(out: Path, pair: PairFiles, prediction, args: argparse.Namespace) -> 
 
     disparity, valid = prediction.disparity, prediction.valid
     io.write_pfm(out / f"{pair.name}.pfm", np.where(valid, disparity, np.inf))
-    disp16 = np.where(valid, np.clip(np.round(disparity * DISP16_SCALE), 1, 65535), 0)
-    io.write_png16(out / f"{pair.name}_disp16.png", disp16.astype(np.uint16))
+    _write_disp16(out / f"{pair.name}_disp16.png", disparity, valid, args)
     io.write_image(out / f"{pair.name}_color.png", prediction.colored)
     if prediction.depth is None:
         return
@@ -276,6 +309,65 @@ def _write(out: Path, pair: PairFiles, prediction, args: argparse.Namespace) -> 
     geometry.write_ply(out / f"{pair.name}.ply", points, colors, binary=not args.ascii_ply)
 
 
+def _write_disp16(path: Path, disparity: np.ndarray, valid: np.ndarray, args) -> None:
+    """KITTI's 16-bit PNG, or with --disp16-offset the offset encoding. Without
+    an offset, a map with negative disparities is skipped with a warning (the
+    PFM holds it); with one, a value still below -offset is an error."""
+    from nbs_jax.data import io
+
+    offset = getattr(args, "disp16_offset", None)
+    if offset is None and np.any(valid & (disparity < 0)):
+        tqdm.write(
+            f"nbs predict: {path.name} not written: negative disparities do not fit KITTI's "
+            "16-bit PNG; pass --disp16-offset PX (or read the .pfm)",
+            file=sys.stderr,
+        )
+        return
+    io.write_disp16(path, disparity, valid, offset or 0.0)
+
+
+def _stereo_calibration(args: argparse.Namespace):
+    """--stereo-calib's calibration, read and checked before the model loads."""
+    if getattr(args, "stereo_calib", None) is None:
+        return None
+    given = [f"--{n}" for n in ("calib", "fx", "baseline") if getattr(args, n) is not None]
+    if given:
+        raise InputError(f"--stereo-calib holds the calibration; drop {', '.join(given)}")
+    if args.resize_mode == "pad":
+        raise InputError("--stereo-calib needs --resize-mode resize or fit (pad crops the view)")
+    from nbs_jax.inference.rectify import read_stereo_calibration
+
+    return read_stereo_calibration(*args.stereo_calib)
+
+
+def _write_unrectified(out: Path, pair: PairFiles, result, args: argparse.Namespace) -> None:
+    """The rectified view's files as <name>_rect*, then depth, points and PLY in
+    the original left camera, and the rectification."""
+    import json
+
+    from nbs_jax.data import io
+    from nbs_jax.inference import geometry
+
+    rect = PairFiles(
+        f"{pair.name}_rect", out / f"{pair.name}_rect_left.png", out / f"{pair.name}_rect_right.png"
+    )
+    for path, image in ((rect.left, result.left_rectified), (rect.right, result.right_rectified)):
+        if image is not None:
+            io.write_image(path, np.round(np.clip(image, 0, 1) * 255).astype(np.uint8))
+    _write(out, rect, result.rectified, args)
+    np.save(out / f"{pair.name}_depth.npy", result.depth)
+    np.save(out / f"{pair.name}_points.npy", result.points)
+    keep = result.valid
+    if args.max_depth is not None:
+        keep = keep & (result.depth <= args.max_depth)
+    colors = io.read_image(pair.left)[keep]
+    geometry.write_ply(
+        out / f"{pair.name}.ply", result.points[keep], colors, binary=not args.ascii_ply
+    )
+    w, h = result.rig.size
+    (out / f"rectification_{w}x{h}.json").write_text(json.dumps(result.rig.to_dict(), indent=1))
+
+
 def run(args: argparse.Namespace) -> int:
     from nbs_jax.config import load_config
     from nbs_jax.inference import Predictor
@@ -284,6 +376,7 @@ def run(args: argparse.Namespace) -> int:
         pairs = find_singles(args.left)
     else:
         pairs = find_pairs(args.left, args.right)
+    stereo = _stereo_calibration(args)
     calib_for = _calibration(args)
     if args.calib == "auto":
         missing = [p.left for p in pairs if find_calib(p.left) is None]
@@ -301,12 +394,22 @@ def run(args: argparse.Namespace) -> int:
         config=load_config(args.config) if args.config else None,
     )
     start = time.perf_counter()
-    inputs = ((pair.left, pair.right, calib_for(pair)) for pair in pairs)
-    results = predictor.iter_predictions(inputs, mono=args.mono)
+    if stereo is not None:
+        from nbs_jax.inference.rectify import iter_unrectified
+
+        views = ((pair.left, pair.right) for pair in pairs)
+        results = iter_unrectified(
+            predictor, views, stereo, alpha=args.rectify_alpha, mono=args.mono
+        )
+        write = _write_unrectified
+    else:
+        inputs = ((pair.left, pair.right, calib_for(pair)) for pair in pairs)
+        results = predictor.iter_predictions(inputs, mono=args.mono)
+        write = _write
     for pair, prediction in tqdm(
         zip(pairs, results, strict=True), total=len(pairs), desc="nbs predict", unit="pair"
     ):
-        _write(out, pair, prediction, args)
+        write(out, pair, prediction, args)
     seconds = time.perf_counter() - start
     rate = len(pairs) / seconds
     print(f"wrote {len(pairs)} pairs to {out} in {seconds:.1f} s ({rate:.2f} pairs/s)")

@@ -107,6 +107,59 @@ def write_png16(path: PathLike, values: np.ndarray) -> None:
         raise DataError(f"cannot write PNG {path}")
 
 
+# KITTI's disparity PNG: uint16 code = round(d * 256), 0 = no value.
+DISP16_SCALE = 256.0
+
+
+def encode_disp16(
+    disparity: np.ndarray,
+    valid: np.ndarray | None = None,
+    offset: float = 0.0,
+    name: str = "disparity",
+) -> np.ndarray:
+    """(H, W) disparity -> uint16 code round((d + offset) * 256), 0 where invalid.
+
+    `offset` = 0 is KITTI's format, which has no room for negative values: a
+    valid disparity below -offset is refused (DataError) rather than clipped,
+    since a clipped value would read back as a wrong positive disparity. A
+    signed map is stored with a stated `offset` >= -min(d) and read back with
+    the same one (`decode_disp16`). Valid values in [0, 1/256) px are stored as
+    code 1 (so they stay valid) and values above the top, 65535 / 256 - offset,
+    saturate there (KITTI's convention).
+    """
+    d = np.asarray(disparity, np.float64)
+    valid = np.isfinite(d) if valid is None else np.asarray(valid, bool) & np.isfinite(d)
+    shifted = np.where(valid, d + offset, 0.0)
+    if valid.any() and shifted[valid].min() < 0:
+        low = float(d[valid].min())
+        raise DataError(
+            f"{name}: disparity {low:.3f} px is below -offset ({-offset:g}); a 16-bit PNG "
+            f"stores d + offset >= 0 only: use an offset of at least {np.ceil(-low):g} px, "
+            "or the PFM, which holds negative values"
+        )
+    code = np.clip(np.round(shifted * DISP16_SCALE), 1, 65535)
+    return np.where(valid, code, 0).astype(np.uint16)
+
+
+def decode_disp16(code: np.ndarray, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """uint16 code -> (disparity code / 256 - offset as float32, valid = code > 0)."""
+    code = np.asarray(code)
+    disparity = code.astype(np.float32) / np.float32(DISP16_SCALE) - np.float32(offset)
+    return disparity, code > 0
+
+
+def write_disp16(
+    path: PathLike, disparity: np.ndarray, valid: np.ndarray | None = None, offset: float = 0.0
+) -> None:
+    """Writes a disparity map as a 16-bit PNG with `encode_disp16`."""
+    write_png16(path, encode_disp16(disparity, valid, offset, name=str(path)))
+
+
+def read_disp16(path: PathLike, offset: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Reads a 16-bit disparity PNG: (disparity, valid) with `decode_disp16`."""
+    return decode_disp16(read_png16(path), offset)
+
+
 def read_mask(path: PathLike) -> np.ndarray:
     """Reads an 8/16-bit mask PNG as its raw (H, W) values (first channel)."""
     mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)

@@ -77,6 +77,11 @@ class SyntheticStereo:
       max_shapes: foreground shapes per scene are drawn from [max_shapes // 3, max_shapes].
       weak: probability that a layer gets a weak (nearly uniform) texture.
       repeat: probability that a layer gets a repetitive texture.
+      disp_offset: shifts the right camera's principal point by this many
+        whole pixels, so every disparity drops by it: disparities lie in
+        [min_disp - disp_offset, max_disp - disp_offset] and can be negative
+        (calib doffs = disp_offset keeps depth = f B / (d + doffs)). The scene
+        is rendered disp_offset px wider and the views cropped apart.
     """
 
     length: int = 1000
@@ -89,6 +94,7 @@ class SyntheticStereo:
     max_shapes: int = 10
     weak: float = 0.15
     repeat: float = 0.15
+    disp_offset: int = 0
 
     def __post_init__(self):
         if self.length < 0:
@@ -103,6 +109,8 @@ class SyntheticStereo:
             raise ConfigError(f"synthetic: max_shapes must be >= 0, got {self.max_shapes}")
         if self.max_shapes > 250:
             raise ConfigError(f"synthetic: max_shapes must be <= 250, got {self.max_shapes}")
+        if self.disp_offset < 0:
+            raise ConfigError(f"synthetic: disp_offset must be >= 0, got {self.disp_offset}")
         if not (0 <= self.weak and 0 <= self.repeat and self.weak + self.repeat <= 1):
             raise ConfigError(
                 f"synthetic: weak={self.weak} and repeat={self.repeat} must be "
@@ -120,13 +128,15 @@ class SyntheticStereo:
         "shapes": "max_shapes",
         "weak": "weak",
         "repeat": "repeat",
+        "disp_offset": "disp_offset",
     }
 
     @classmethod
     def from_spec(cls, spec: str) -> SyntheticStereo:
         """Parses `LENGTH[@key=value,...]`, e.g. `64@seed=123,h=154,w=280,max_disp=64`.
 
-        Keys: seed, h, w, min_disp, max_disp, photometric (0/1), shapes, weak, repeat.
+        Keys: seed, h, w, min_disp, max_disp, photometric (0/1), shapes, weak, repeat,
+        disp_offset.
         """
         head, _, tail = spec.strip().partition("@")
         try:
@@ -170,13 +180,42 @@ class SyntheticStereo:
         if max_disp is not None:
             hi = max(min(hi, float(max_disp)), lo + 1.0)
         rng = np.random.default_rng([self.seed, index])
-        sample = _render_scene(rng, self.height, self.width, lo, hi, self)
+        offset = self.disp_offset
+        sample = _render_scene(rng, self.height, self.width + offset, lo, hi, self)
+        if offset:
+            sample = _shift_principal_point(sample, offset)
         sample["meta"] = {
             "dataset": "synthetic",
             "scene": f"{self.seed}/{index}",
             "paths": {},
         }
         return sample
+
+
+def _shift_principal_point(sample: dict[str, Any], offset: int) -> dict[str, Any]:
+    """A pair rendered `offset` px wider -> the same scene seen with the right
+    camera's principal point `offset` px further right.
+
+    Keeping the left view's columns [offset, W) and the right view's [0, W -
+    offset) moves every left pixel `offset` px left while the right pixels stay,
+    so x_l - x_r, the disparity of both views, drops by `offset`.
+    """
+    w = sample["left"].shape[1] - offset
+    disparity = sample["disparity"][:, offset:] - np.float32(offset)
+    # The right pixel x - d must still lie inside the narrower right view.
+    inside = np.arange(w, dtype=np.float32)[None] - disparity <= w - 1
+    calib = dict(sample["calib"])
+    calib["cx"] -= offset
+    calib["doffs"] += offset
+    return {
+        "left": np.ascontiguousarray(sample["left"][:, offset:]),
+        "right": np.ascontiguousarray(sample["right"][:, :w]),
+        "disparity": np.ascontiguousarray(disparity),
+        "valid": np.ascontiguousarray(sample["valid"][:, offset:]),
+        "nocc": np.ascontiguousarray(sample["nocc"][:, offset:] & inside),
+        "disparity_right": sample["disparity_right"][:, :w] - np.float32(offset),
+        "calib": calib,
+    }
 
 
 def _parse_field(kind: Any, text: str) -> Any:

@@ -43,7 +43,8 @@ class Prediction:
     """One pair's result at the input's original size."""
 
     disparity: np.ndarray  # (H, W) float32, pixels of the left view
-    valid: np.ndarray  # (H, W) bool: finite and positive (pad-mode crops are not)
+    # (H, W) bool: finite and positive (any sign for a signed model); pad-mode crops are not
+    valid: np.ndarray
     colored: np.ndarray  # (H, W, 3) uint8 RGB, turbo over the robust disparity range
     depth: np.ndarray | None = None  # (H, W) float32 in the baseline's unit, inf where invalid
     calib: dict[str, float] | None = None
@@ -203,6 +204,8 @@ class Predictor:
         self.batch_size = batch_size
         self.resize_mode = resize_mode
         self.config = config
+        # A signed model's negative disparities are predictions, not holes.
+        self.signed = config is not None and config.model.decoder.get("output") == "signed"
         self.params = jax.device_put(params)
         self._jitted = jax.jit(apply_fn)
         self._compiled: dict[tuple[int, ...], Any] = {}
@@ -280,7 +283,7 @@ class Predictor:
 
     def _finish(self, native_disparity: np.ndarray, pair: _Pair) -> Prediction:
         disparity = sizing.undo_disparity(pair.plan, native_disparity)
-        valid = np.isfinite(disparity) & (disparity > 0)
+        valid = np.isfinite(disparity) & ((disparity > 0) | self.signed)
         depth = None
         if pair.calib is not None:
             c = pair.calib

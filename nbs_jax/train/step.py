@@ -59,14 +59,16 @@ def check_batch_layout(config: ConfigDict, batch_shards: int) -> int:
     return batch // k
 
 
-def _gt_mean(batch: Batch) -> jax.Array:
+def _gt_mean(batch: Batch, signed: bool = False) -> jax.Array:
     """Mean valid ground-truth disparity: a data monitor (and a data-order fingerprint)."""
-    mask = valid_mask(batch["disparity"], batch["valid"])
+    mask = valid_mask(batch["disparity"], batch["valid"], signed)
     total = jnp.sum(jnp.where(mask, batch["disparity"], 0.0))
     return total / jnp.maximum(jnp.sum(mask), 1)
 
 
 def make_loss_fn(model: NBS, config: ConfigDict) -> Callable[..., tuple[jax.Array, Metrics]]:
+    signed = model.decoder.output == "signed"  # supervise negative gt too
+
     def loss_fn(params: Any, batch: Batch, rng: jax.Array) -> tuple[jax.Array, Metrics]:
         pred = model.apply(
             {"params": params},
@@ -74,8 +76,10 @@ def make_loss_fn(model: NBS, config: ConfigDict) -> Callable[..., tuple[jax.Arra
             as_images(batch["right"]),
             rngs={"dropout": rng},
         )
-        loss, terms = total_loss(pred, batch["disparity"], batch["valid"], config.loss)
-        return loss, {**terms, "gt_disparity_mean": _gt_mean(batch)}
+        loss, terms = total_loss(
+            pred, batch["disparity"], batch["valid"], config.loss, signed=signed
+        )
+        return loss, {**terms, "gt_disparity_mean": _gt_mean(batch, signed)}
 
     return loss_fn
 
@@ -191,7 +195,13 @@ def make_eval_step(
             pred = model.apply(
                 {"params": params}, as_images(batch["left"]), as_images(batch["right"])
             )
-        return batch_metrics_jax(pred, batch["disparity"], batch["valid"], batch.get("nocc"))
+        return batch_metrics_jax(
+            pred,
+            batch["disparity"],
+            batch["valid"],
+            batch.get("nocc"),
+            signed=model.decoder.output == "signed",
+        )
 
     batch_sh = partitioning.batch_sharding(mesh, rules)
     jitted = jax.jit(
