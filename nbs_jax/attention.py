@@ -1,14 +1,22 @@
-"""Scaled dot-product attention, three interchangeable implementations.
+"""Scaled dot-product attention, interchangeable implementations.
 
 All take q, k, v shaped (batch, length, heads, head_dim) and return the same
-shape. They agree numerically (tests/test_attention.py):
+shape. They agree numerically, forward and backward (tests/test_attention.py):
 
 - "xla": the textbook einsum + softmax. Materialises (B, H, Nq, Nk) scores.
+  It is the reference, the graph the ONNX export converts, and the one whose
+  FLOPs XLA's cost analysis counts (the others loop, and XLA counts a loop
+  body once).
+- "rows": a loop over (batch * head, query block) tiles, each with its full row
+  of keys and the same arithmetic as "xla". Exact, and no (Nq, Nk) buffer is
+  ever allocated; the faster CPU formulation at NBS-L's sizes
+  (`benchmarks/model_cost.py --breakdown`).
 - "blocked": online softmax over key blocks inside a map over query blocks,
   in pure JAX. Peak memory is O(Nq_block * Nk_block) per head instead of
   O(Nq * Nk); the key step is rematerialised so that its backward pass does
-  not store every block's scores. This is the CPU/TPU path at high
-  resolution (~26k joint tokens at 1932x1330).
+  not store every block's scores.
+- "auto": "rows" when lowered for CPU, "xla" elsewhere (`lax.platform_dependent`,
+  so a multi-platform `jax.export` carries both).
 - "cudnn": `jax.nn.dot_product_attention(implementation="cudnn")`, the
   FlashAttention kernel on NVIDIA GPUs (fp16/bf16 only).
 """
@@ -25,7 +33,7 @@ from nbs_jax.errors import ConfigError
 
 AttentionFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
-IMPLEMENTATIONS = ("xla", "blocked", "cudnn")
+IMPLEMENTATIONS = ("xla", "rows", "blocked", "auto", "cudnn")
 
 
 def xla_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
@@ -105,6 +113,63 @@ def blocked_attention(
     return out.swapaxes(1, 2)
 
 
+def rows_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, block_size: int = 256) -> jax.Array:
+    """Exact attention one (batch * head, query block) tile at a time.
+
+    Each step is xla_attention's arithmetic on a (block, Nk) tile, with the
+    softmax over the whole row of keys, so nothing is rescaled (unlike
+    "blocked") and no (Nq, Nk) buffer exists: the tile stays in cache, and the
+    step's temporaries are the same few MB on every iteration instead of
+    hundreds of MB allocated and freed per call. The step is rematerialised:
+    the backward pass recomputes its tile instead of storing all of them,
+    which would rebuild the full score matrix.
+    """
+    b, nq, h, d = q.shape
+    if nq <= block_size:  # one block: the loop would only add overhead
+        return xla_attention(q, k, v)
+    # `block_size` is the largest block; equal blocks rounded up to 8 rows pad
+    # NBS-L's 2696 and 5392 tokens by 1 % instead of 4 % (blocks of 256).
+    num_qb = -(-nq // block_size)
+    qb = -(-nq // num_qb)
+    qb += -qb % 8
+    scale = jnp.asarray(d**-0.5, q.dtype)
+    q, k, v = (x.swapaxes(1, 2).reshape(b * h, -1, d) for x in (q, k, v))  # (B*H, N, D)
+    # Padded query rows attend like any other and are cut off at the end;
+    # keys are never padded, so no mask is needed.
+    q = _pad_to_multiple(q * scale, 1, qb)
+    num_qb = q.shape[1] // qb
+    q = q.reshape(b * h, num_qb, qb, d)
+
+    def one_head(args: tuple[jax.Array, jax.Array, jax.Array]) -> jax.Array:
+        q_head, k_head, v_head = args  # (num_qb, qb, D), (Nk, D), (Nk, D)
+
+        @jax.checkpoint
+        def one_block(q_block: jax.Array) -> jax.Array:  # (qb, D) -> (qb, D)
+            s = jnp.einsum("qd,kd->qk", q_block, k_head).astype(jnp.float32)
+            # The shift cancels in the ratio, so it needs no gradient.
+            s = s - jax.lax.stop_gradient(s.max(axis=-1, keepdims=True))
+            p = jnp.exp(s)
+            out = jnp.einsum("qk,kd->qd", p.astype(v_head.dtype), v_head).astype(jnp.float32)
+            return (out / p.sum(axis=-1, keepdims=True)).astype(v_head.dtype)
+
+        return jax.lax.map(one_block, q_head)
+
+    out = jax.lax.map(one_head, (q, k, v))  # (B*H, num_qb, qb, D)
+    out = out.reshape(b, h, num_qb * qb, d)[:, :, :nq]
+    return out.swapaxes(1, 2)
+
+
+def auto_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, block_size: int = 256) -> jax.Array:
+    """ "rows" on CPU, "xla" on every other platform, chosen at lowering."""
+    return jax.lax.platform_dependent(
+        q,
+        k,
+        v,
+        cpu=functools.partial(rows_attention, block_size=block_size),
+        default=xla_attention,
+    )
+
+
 def cudnn_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
     return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
 
@@ -112,8 +177,12 @@ def cudnn_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
 def get_attention(name: str, block_size: int = 256) -> AttentionFn:
     if name == "xla":
         return xla_attention
+    if name == "rows":
+        return functools.partial(rows_attention, block_size=block_size)
     if name == "blocked":
         return functools.partial(blocked_attention, block_size=block_size)
+    if name == "auto":
+        return functools.partial(auto_attention, block_size=block_size)
     if name == "cudnn":
         return cudnn_attention
     raise ConfigError(f"model.attention must be one of {IMPLEMENTATIONS}, got {name!r}")

@@ -11,6 +11,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from nbs_jax._malloc import tune_malloc
 from nbs_jax.errors import NbsError
 
 COMMANDS = ("info", "train", "eval", "predict", "export", "convert", "data", "demo")
@@ -39,6 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    # First, before build_parser imports the commands and with them jax: glibc
+    # malloc tuning for XLA:CPU (nbs_jax/_malloc.py; NBS_MALLOC_TUNING=0 to opt out).
+    tune_malloc()
     args = build_parser().parse_args(argv)
     try:
         return int(args._run(args) or 0)
