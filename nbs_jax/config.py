@@ -58,6 +58,19 @@ def base_config() -> ConfigDict:
     c.model.attention_block_size = 256  # key/query block for "blocked"; 256 is fastest on CPU
     c.model.dtype = "float32"  # compute dtype; params stay float32
     c.model.remat = False  # rematerialise each transformer block
+    # Options for training from scratch (nbs_jax.vit.AttentionOptions); all off
+    # in the paper's configs, which start from DINOv2.
+    c.model.qk_norm = False  # LayerNorm with a learnable gain on q and k
+    c.model.rope = False  # 2D axial RoPE on patch tokens' q and k
+    c.model.rope_base = 100.0  # DINOv3's base, coordinates in [-1, 1]
+    # Diagnostic baseline, not NBS: both views on channels into one patch embedding.
+    c.model.early_fusion = False
+    c.model.init = ConfigDict()
+    c.model.init.pos_embed = "normal"  # "normal" (DINOv2) | "sincos" (nbs_jax.vit.sincos_grid)
+    c.model.init.pos_embed_std = 0.02  # DINOv2's; ~1 makes positions visible from scratch
+    c.model.init.view_embed_std = 0.02
+    c.model.init.mimetic_qk = 0.0  # alpha: sum_h W_q^h W_k^hT = alpha I at init (0 = off)
+    c.model.init.mimetic_vo = 0.0  # beta: sum_h W_v^h W_o^h = -beta I at init (0 = off)
     c.model.decoder = ConfigDict()
     c.model.decoder.features = 256
     # DINOv2/mmseg post-process channels: 351.8 M params in total for ViT-L,
@@ -80,6 +93,14 @@ def base_config() -> ConfigDict:
     # paper's formula per image), then averaged over images; "pooled": one
     # normalisation by the valid count of the whole batch.
     c.loss.reduction = "per_image"
+    # A training aid for models without pretraining, never in the paper's
+    # configs (nbs_jax.routing): cross-entropy of one head's attention per
+    # global block against the ground-truth right tokens (STTR-style), added
+    # with `weight` decayed linearly to 0 over `decay_steps` (0 = constant).
+    c.loss.attention_aux = ConfigDict()
+    c.loss.attention_aux.weight = 0.0  # 0 = off
+    c.loss.attention_aux.decay_steps = 0
+    c.loss.attention_aux.head = 0
 
     # Read by nbs_jax.optim.build_optimizer.
     c.optim = ConfigDict()

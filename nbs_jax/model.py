@@ -20,7 +20,14 @@ import jax.numpy as jnp
 from nbs_jax.config import ConfigDict
 from nbs_jax.dpt import DPT, OUTPUTS
 from nbs_jax.errors import ConfigError, InputError
-from nbs_jax.vit import VIT_SIZES, Encoder, ViTSize, default_decoder_layers, global_layers
+from nbs_jax.vit import (
+    VIT_SIZES,
+    AttentionOptions,
+    Encoder,
+    ViTSize,
+    default_decoder_layers,
+    global_layers,
+)
 
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 DTYPE_ALIASES = {"fp32": "float32", "bf16": "bfloat16", "fp16": "float16"}
@@ -36,9 +43,16 @@ def parse_dtype(name: str) -> jnp.dtype:
 
 
 class NBS(nn.Module):
+    """`early_fusion` is a diagnostic baseline, not NBS: the two views are
+    concatenated on channels into one 6-channel image, so one patch token sees
+    both views and no attention has to route between them. It bounds what the
+    decoder, the data and the budget reach once matching is trivial
+    (`benchmarks/matching_ladder.py`)."""
+
     encoder: Encoder
     decoder: DPT
     decoder_layers: tuple[int, ...]
+    early_fusion: bool = False
 
     def __call__(self, left: jax.Array, right: jax.Array) -> jax.Array:
         """left, right: (B, H, W, 3) in [0, 1]. Returns disparity in pixels, (B, H, W) f32."""
@@ -46,7 +60,10 @@ class NBS(nn.Module):
             raise InputError(f"left and right shapes differ: {left.shape} vs {right.shape}")
         if left.ndim != 4 or left.shape[-1] != 3:
             raise InputError(f"expected images of shape (B, H, W, 3), got {left.shape}")
-        images = jnp.stack([left, right], axis=1)
+        if self.early_fusion:
+            images = jnp.concatenate([left, right], axis=-1)[:, None]
+        else:
+            images = jnp.stack([left, right], axis=1)
         layers = self.encoder(images, self.decoder_layers)
         prefix = 1 + self.encoder.num_registers
         left_patches = [t[:, 0, prefix:] for t in layers]
@@ -84,9 +101,24 @@ def build_encoder(model_config: ConfigDict, **overrides: Any) -> Encoder:
         layerscale_init=model_config.get("layerscale_init", 1e-5),
         remat=model_config.remat,
         dtype=parse_dtype(model_config.dtype),
+        options=attention_options(model_config),
+        pos_init_std=model_config.init.pos_embed_std,
+        view_init_std=model_config.init.view_embed_std,
+        pos_init=model_config.init.pos_embed,
     )
     kwargs.update(overrides)
     return Encoder(**kwargs)
+
+
+def attention_options(model_config: ConfigDict, **overrides: Any) -> AttentionOptions:
+    return AttentionOptions(
+        mimetic_qk=float(model_config.init.mimetic_qk),
+        mimetic_vo=float(model_config.init.mimetic_vo),
+        qk_norm=bool(model_config.qk_norm),
+        rope=bool(model_config.rope),
+        rope_base=float(model_config.rope_base),
+        **overrides,
+    )
 
 
 def decoder_output(decoder_config: ConfigDict) -> dict[str, Any]:
@@ -134,7 +166,12 @@ def build_model(config: ConfigDict, **overrides: Any) -> NBS:
         **decoder_output(dec),
         dtype=encoder.dtype,
     )
-    return NBS(encoder=encoder, decoder=decoder, decoder_layers=layers)
+    return NBS(
+        encoder=encoder,
+        decoder=decoder,
+        decoder_layers=layers,
+        early_fusion=bool(m.early_fusion),
+    )
 
 
 def dummy_inputs(

@@ -12,6 +12,11 @@ Positional embeddings are shared by the two views, so a global layer could
 not tell whose token it sees. We add a learned per-view embedding (2, D) to
 every token of a view (cls and registers included) after the positional
 embedding. It is our choice: the paper does not say how views are told apart.
+
+Options for models trained from scratch (all off by default, so the paper's
+configs stay DINOv2-faithful; see `AttentionOptions`): mimetic q/k/v/out
+initialisation, QK-norm, 2D axial RoPE, and the init scale of the positional
+grid and the view embedding. With DINOv2 weights none of them is needed.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from dataclasses import dataclass
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from nbs_jax.attention import get_attention
 from nbs_jax.errors import ConfigError, InputError
@@ -97,6 +103,115 @@ def _dense_init():
     return nn.initializers.truncated_normal(0.02)
 
 
+@dataclass(frozen=True)
+class AttentionOptions:
+    """Attention options for models trained from scratch. All off by default:
+    with DINOv2 weights (the paper's configs) none is needed, and each changes
+    the network. Use them when no pretrained encoder is loaded (`nbs demo`,
+    ablations); `benchmarks/matching_ladder.py` measures each.
+
+    Attributes:
+      mimetic_qk: alpha > 0 initialises W_q = W_k = sqrt(alpha) O (+ the usual
+        0.02 noise, drawn independently), with O one random orthogonal (D, D)
+        matrix split over the heads, so sum_h W_q^h W_k^h^T = alpha I: attention
+        starts as a softmax over token similarity (Trockman & Kolter 2023).
+      mimetic_vo: beta != 0 initialises W_v = sqrt(|beta|) O', W_o = -sign(beta)
+        sqrt(|beta|) O'^T, so sum_h W_v^h W_o^h = -beta I (pretrained ViTs show
+        beta > 0, the paper's figure).
+      qk_norm: LayerNorm with a learnable gain over head_dim on q and k (ViT-22B,
+        Depth Anything 3), which bounds |logit| by sqrt(head_dim) * gain^2.
+      rope: 2D axial rotary embedding on the q and k of patch tokens, cls and
+        registers unrotated (DINOv3 / CroCo style): coordinates normalised to
+        [-1, 1] per axis, periods rope_base^(4i / head_dim). Both views use the
+        same coordinates, so a joint layer sees a left-right pair's offset.
+      capture_qk: sow the (post-RoPE, post-norm) q and k of global blocks into
+        the "intermediates" collection, for the attention auxiliary loss and
+        the routing diagnostic. Adds no parameter.
+    """
+
+    mimetic_qk: float = 0.0
+    mimetic_vo: float = 0.0
+    qk_norm: bool = False
+    rope: bool = False
+    rope_base: float = 100.0
+    capture_qk: bool = False
+
+
+def _orthogonal_heads(key: jax.Array, width: int, num_heads: int, scale: float) -> jax.Array:
+    """sqrt(scale) * a random orthogonal (D, D) matrix as (D, H, hd)."""
+    o = jax.nn.initializers.orthogonal()(key, (width, width), jnp.float32)
+    return jnp.sqrt(scale) * o.reshape(width, num_heads, width // num_heads)
+
+
+def _plus_dense_init(base: jax.Array):
+    """An initializer returning `base` plus the default 0.02 truncated normal."""
+
+    def init(key, shape, dtype=jnp.float32):
+        return (base.reshape(shape) + _dense_init()(key, shape, dtype)).astype(dtype)
+
+    return init
+
+
+def rope_tables(
+    grid: tuple[int, int], prefix: int, head_dim: int, base: float
+) -> tuple[jax.Array, jax.Array]:
+    """cos and sin, each (prefix + h*w, head_dim), for `apply_rope`; prefix rows
+    are the identity rotation. Half of head_dim rotates with y, half with x."""
+    if head_dim % 4:
+        raise ConfigError(f"model.rope needs head_dim divisible by 4, got {head_dim}")
+    h, w = grid
+    n_freq = head_dim // 4
+    periods = base ** (jnp.arange(n_freq, dtype=jnp.float32) / n_freq)
+    ys = (jnp.arange(h, dtype=jnp.float32) + 0.5) / h * 2 - 1
+    xs = (jnp.arange(w, dtype=jnp.float32) + 0.5) / w * 2 - 1
+    yy, xx = jnp.meshgrid(ys, xs, indexing="ij")
+    coords = jnp.stack([yy.reshape(-1), xx.reshape(-1)], -1)  # (h*w, 2)
+    angles = 2 * jnp.pi * coords[:, :, None] / periods  # (h*w, 2, n_freq)
+    angles = jnp.tile(angles.reshape(h * w, 2 * n_freq), (1, 2))  # rotate-half layout
+    angles = jnp.concatenate([jnp.zeros((prefix, head_dim)), angles], 0)
+    return jnp.cos(angles), jnp.sin(angles)
+
+
+def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
+    """x (..., L, H, hd) with L a multiple of the per-view length n = cos.shape[0]
+    (views are contiguous in both the local and the global layout)."""
+    n, hd = cos.shape
+    shape = x.shape
+    x = x.reshape(-1, n, shape[-2], hd)
+    x1, x2 = jnp.split(x, 2, axis=-1)
+    rotated = jnp.concatenate([-x2, x1], axis=-1)
+    cos, sin = (t[:, None, :].astype(x.dtype) for t in (cos, sin))
+    return (x * cos + rotated * sin).reshape(shape)
+
+
+def sincos_grid(size: int, width: int) -> np.ndarray:
+    """(size, size, width) 2D sine-cosine embedding (MAE), unit RMS: half the
+    channels encode y, half x, each as sin/cos at geometric frequencies."""
+    if width % 4:
+        raise ConfigError(f"a sincos positional grid needs width divisible by 4, got {width}")
+    n = width // 4
+    freqs = 1.0 / 10000 ** (np.arange(n) / n)
+    pos = np.arange(size, dtype=np.float64)
+    angles = pos[:, None] * freqs[None]  # (size, n)
+    axis = np.concatenate([np.sin(angles), np.cos(angles)], 1)  # (size, width/2)
+    grid = np.concatenate(
+        [np.broadcast_to(axis[:, None], (size, size, width // 2)),
+         np.broadcast_to(axis[None, :], (size, size, width // 2))], -1)  # fmt: skip
+    return (grid / np.sqrt((grid**2).mean())).astype(np.float32)
+
+
+def pos_grid_init(kind: str, std: float) -> nn.initializers.Initializer:
+    if kind == "normal":
+        return nn.initializers.normal(std)
+    if kind == "sincos":
+        def init(key, shape, dtype=jnp.float32):
+            del key
+            return jnp.asarray(std * sincos_grid(shape[0], shape[-1]), dtype)
+
+        return init
+    raise ConfigError(f"model.init.pos_embed must be 'normal' or 'sincos', got {kind!r}")
+
+
 class HeadProjection(nn.Module):
     """x (..., D) -> (..., H, hd), kernel (D, H, hd).
 
@@ -107,12 +222,13 @@ class HeadProjection(nn.Module):
     num_heads: int
     head_dim: int
     dtype: jnp.dtype = jnp.float32
+    kernel_init: nn.initializers.Initializer = _dense_init()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel = self.param(
             "kernel",
-            _logical(_dense_init(), ("embed", "heads", "head_dim")),
+            _logical(self.kernel_init, ("embed", "heads", "head_dim")),
             (x.shape[-1], self.num_heads, self.head_dim),
         )
         bias = self.param(
@@ -129,12 +245,13 @@ class HeadOutput(nn.Module):
 
     width: int
     dtype: jnp.dtype = jnp.float32
+    kernel_init: nn.initializers.Initializer = _dense_init()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel = self.param(
             "kernel",
-            _logical(_dense_init(), ("heads", "head_dim", "embed")),
+            _logical(self.kernel_init, ("heads", "head_dim", "embed")),
             (*x.shape[-2:], self.width),
         )
         bias = self.param("bias", _logical(nn.initializers.zeros, ("embed",)), (self.width,))
@@ -147,18 +264,47 @@ class Attention(nn.Module):
     attention: str = "xla"
     block_size: int = 256
     dtype: jnp.dtype = jnp.float32
+    options: AttentionOptions = AttentionOptions()
+    capture: bool = False  # sow q and k (global blocks with options.capture_qk)
+
+    def _inits(self, width: int) -> dict[str, nn.initializers.Initializer]:
+        """Kernel initializers; the mimetic ones share one orthogonal draw between
+        q and k (and v and out), which per-parameter keys cannot give."""
+        inits = dict.fromkeys(("query", "key", "value", "out"), _dense_init())
+        opts = self.options
+        if not self.is_initializing() or not (opts.mimetic_qk or opts.mimetic_vo):
+            return inits
+        h = self.num_heads
+        key_qk, key_vo = jax.random.split(self.make_rng("params"))
+        if opts.mimetic_qk:
+            base = _orthogonal_heads(key_qk, width, h, opts.mimetic_qk)
+            inits["query"] = inits["key"] = _plus_dense_init(base)
+        if opts.mimetic_vo:
+            beta = opts.mimetic_vo
+            base = _orthogonal_heads(key_vo, width, h, abs(beta))
+            inits["value"] = _plus_dense_init(base)
+            inits["out"] = _plus_dense_init(-jnp.sign(beta) * base.transpose(1, 2, 0))
+        return inits
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
         width = x.shape[-1]
         head_dim = width // self.num_heads
+        inits = self._inits(width)
         q, k, v = (
-            HeadProjection(self.num_heads, head_dim, self.dtype, name=n)(x)
+            HeadProjection(self.num_heads, head_dim, self.dtype, inits[n], name=n)(x)
             for n in ("query", "key", "value")
         )
+        if self.options.qk_norm:
+            q = layer_norm(self.dtype, "query_norm", use_bias=False)(q)
+            k = layer_norm(self.dtype, "key_norm", use_bias=False)(k)
+        if rope is not None:
+            q, k = apply_rope(q, *rope), apply_rope(k, *rope)
+        if self.capture:
+            self.sow("intermediates", "qk", (q, k))
         out = get_attention(self.attention, self.block_size)(q, k, v)
         out = nn.with_logical_constraint(out, ("batch", "length", "heads", "head_dim"))
-        return HeadOutput(width, self.dtype, name="out")(out)
+        return HeadOutput(width, self.dtype, inits["out"], name="out")(out)
 
 
 class Mlp(nn.Module):
@@ -186,10 +332,11 @@ class Mlp(nn.Module):
         )(x)
 
 
-def layer_norm(dtype, name: str) -> nn.LayerNorm:
+def layer_norm(dtype, name: str, use_bias: bool = True) -> nn.LayerNorm:
     return nn.LayerNorm(
         epsilon=1e-6,
         dtype=dtype,
+        use_bias=use_bias,
         scale_init=_logical(nn.initializers.ones, ("norm",)),
         bias_init=_logical(nn.initializers.zeros, ("norm",)),
         name=name,
@@ -217,13 +364,22 @@ class Block(nn.Module):
     block_size: int = 256
     layerscale_init: float = 1e-5
     dtype: jnp.dtype = jnp.float32
+    options: AttentionOptions = AttentionOptions()
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
         b, v, n, d = x.shape
         y = layer_norm(self.dtype, "norm1")(x)
         y = y.reshape(b, v * n, d) if self.is_global else y.reshape(b * v, n, d)
-        y = Attention(self.num_heads, self.attention, self.block_size, self.dtype, name="attn")(y)
+        y = Attention(
+            self.num_heads,
+            self.attention,
+            self.block_size,
+            self.dtype,
+            self.options,
+            capture=self.options.capture_qk and self.is_global,
+            name="attn",
+        )(y, rope)
         x = x + LayerScale(self.layerscale_init, name="ls1")(y.reshape(b, v, n, d))
         y = Mlp(self.mlp_dim, self.dtype, name="mlp")(layer_norm(self.dtype, "norm2")(x))
         x = x + LayerScale(self.layerscale_init, name="ls2")(y)
@@ -248,6 +404,17 @@ class Encoder(nn.Module):
     layerscale_init: float = 1e-5
     remat: bool = False
     dtype: jnp.dtype = jnp.float32
+    options: AttentionOptions = AttentionOptions()
+    # Init std of the positional grid and the view embedding (DINOv2: 0.02).
+    # From scratch, 0.02 is ~1.5 % of the patch embedding's output RMS (~1.3),
+    # so attention can see neither a token's position nor its view; ~1 makes
+    # both visible. Only the initialisation changes, not the network.
+    pos_init_std: float = 0.02
+    view_init_std: float = 0.02
+    # "normal" (DINOv2) or "sincos": a 2D sine-cosine grid (MAE) with RMS
+    # pos_init_std, whose low frequencies are nearly linear in position, so that
+    # an attention-weighted mean of positions reads out as an offset.
+    pos_init: str = "normal"
 
     def _check_size(self, height: int, width: int) -> tuple[int, int]:
         p = self.patch_size
@@ -262,21 +429,22 @@ class Encoder(nn.Module):
 
     @nn.compact
     def __call__(self, images: jax.Array, layers: Sequence[int]) -> list[jax.Array]:
-        """images: (B, V, H, W, 3) in [0, 1]."""
-        b, v, height, width, _ = images.shape
+        """images: (B, V, H, W, 3k) in [0, 1] (k RGB images stacked on channels:
+        k = 2 is the early-fusion diagnostic, `NBS.early_fusion`)."""
+        b, v, height, width, c = images.shape
         h, w = self._check_size(height, width)
         p, d = self.patch_size, self.width
 
-        mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
-        std = jnp.asarray(IMAGENET_STD, jnp.float32)
+        mean = jnp.tile(jnp.asarray(IMAGENET_MEAN, jnp.float32), c // 3)
+        std = jnp.tile(jnp.asarray(IMAGENET_STD, jnp.float32), c // 3)
         x = ((images.astype(jnp.float32) - mean) / std).astype(self.dtype)
 
-        x = PatchEmbed(p, d, self.dtype, name="patch_embed")(x.reshape(b * v, height, width, 3))
+        x = PatchEmbed(p, d, self.dtype, name="patch_embed")(x.reshape(b * v, height, width, c))
         x = x.reshape(b, v, h * w, d)
 
         pos = self.param(
             "pos_embed",
-            _logical(nn.initializers.normal(0.02), (None, None, "embed")),
+            _logical(pos_grid_init(self.pos_init, self.pos_init_std), (None, None, "embed")),
             (self.pos_grid, self.pos_grid, d),
         )
         x = x + resample_grid(pos, (h, w)).reshape(1, 1, h * w, d).astype(self.dtype)
@@ -295,11 +463,18 @@ class Encoder(nn.Module):
 
         if self.view_embedding and v > 1:
             view = self.param(
-                "view_embed", _logical(nn.initializers.normal(0.02), (None, "embed")), (2, d)
+                "view_embed",
+                _logical(nn.initializers.normal(self.view_init_std), (None, "embed")),
+                (2, d),
             )
             if v != 2:
                 raise InputError(f"the encoder reads 1 or 2 views, got {v}")
             x = x + view[None, :, None, :].astype(self.dtype)
+
+        rope = None
+        if self.options.rope:
+            head_dim = d // self.num_heads
+            rope = rope_tables((h, w), prefix.shape[0], head_dim, self.options.rope_base)
 
         block_cls = nn.remat(Block) if self.remat else Block
         norm = layer_norm(self.dtype, "norm")
@@ -314,8 +489,9 @@ class Encoder(nn.Module):
                 block_size=self.block_size,
                 layerscale_init=self.layerscale_init,
                 dtype=self.dtype,
+                options=self.options,
                 name=f"block_{i:02d}",
-            )(x)
+            )(x, rope)
             if i in wanted:
                 outputs[i] = norm(x)
         return [outputs[i] for i in layers]

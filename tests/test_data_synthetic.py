@@ -137,6 +137,55 @@ def test_open_source_synthetic():
     check_sample(src[0])
 
 
+# ---------------------------------------------------------------- the ladder's variants
+
+
+def test_plane_layout_is_a_constant_shift_by_whole_steps():
+    src = SyntheticStereo.from_spec(
+        "12@seed=2,h=32,w=64,layout=plane,texture=dots,min_disp=8,max_disp=24,"
+        "disp_step=8,photometric=0"
+    )
+    seen = set()
+    for i in range(len(src)):
+        s = src[i]
+        d = float(s["disparity"][0, 0])
+        assert np.all(s["disparity"] == d) and d in (8.0, 16.0, 24.0)
+        seen.add(d)
+        # The right view is the left one shifted by d pixels.
+        np.testing.assert_allclose(
+            s["right"][:, : 64 - int(d)].astype(float), s["left"][:, int(d) :].astype(float), atol=2
+        )
+    assert len(seen) > 1
+
+
+def test_dots_give_every_surface_the_same_texture():
+    from nbs_jax.data import synthetic
+
+    cfg = SyntheticStereo(height=48, width=80, texture="dots", max_shapes=8)
+    rng = np.random.default_rng(0)
+    surfaces = synthetic._make_surfaces(rng, 48, 80, 1.0, 16.0, cfg)
+    assert len(surfaces) > 2
+    for s in surfaces[1:]:
+        assert s.field is surfaces[0].field
+        np.testing.assert_array_equal(s.tex_affine, surfaces[0].tex_affine)
+        np.testing.assert_array_equal(s.palette, surfaces[0].palette)
+    # ... and the default bank gives them different ones.
+    bank = synthetic._make_surfaces(np.random.default_rng(0), 48, 80, 1.0, 16.0,
+                                    SyntheticStereo(height=48, width=80, max_shapes=8))  # fmt: skip
+    assert any(not np.array_equal(s.tex_affine, bank[0].tex_affine) for s in bank[1:])
+    # Depth still comes through the views: the reprojection holds as for any scene.
+    s = SyntheticStereo(length=1, seed=4, height=48, width=80, texture="dots", photometric=False)[0]
+    err = reprojection_error(s).mean()
+    assert err < 5 and reprojection_error(s, s["disparity"] + 0.5).mean() > 1.3 * err
+
+
+def test_bad_variant_is_refused():
+    with pytest.raises(ConfigError, match="texture"):
+        SyntheticStereo(texture="stripes")
+    with pytest.raises(ConfigError, match="layout"):
+        SyntheticStereo.from_spec("4@layout=room")
+
+
 def test_shifted_principal_point_gives_negative_disparities():
     plain = SyntheticStereo(length=4, seed=7, height=48, width=80, min_disp=1, max_disp=12,
                             photometric=False)  # fmt: skip

@@ -63,6 +63,9 @@ _MIN_CELL = 2
 
 _LUMA = np.array([0.299, 0.587, 0.114])
 
+TEXTURES = ("bank", "dots")
+LAYOUTS = ("scene", "plane")
+
 
 @dataclasses.dataclass(frozen=True)
 class SyntheticStereo:
@@ -77,11 +80,24 @@ class SyntheticStereo:
       max_shapes: foreground shapes per scene are drawn from [max_shapes // 3, max_shapes].
       weak: probability that a layer gets a weak (nearly uniform) texture.
       repeat: probability that a layer gets a repetitive texture.
+      texture: "bank" (each surface its own procedural texture) or "dots":
+        every surface shows the same 2-px random-dot field through the same
+        left-image mapping, a layered random-dot stereogram in which one view
+        alone holds no depth cue (Julesz).
+      layout: "scene" (background, ground, shapes) or "plane": one
+        fronto-parallel plane, i.e. the right view is a constant shift of the
+        left one.
+      disp_step: > 0 draws a "plane"'s disparity from the multiples of this
+        step in [min_disp, max_disp] (e.g. whole patches) instead of uniformly.
       disp_offset: shifts the right camera's principal point by this many
         whole pixels, so every disparity drops by it: disparities lie in
         [min_disp - disp_offset, max_disp - disp_offset] and can be negative
         (calib doffs = disp_offset keeps depth = f B / (d + doffs)). The scene
         is rendered disp_offset px wider and the views cropped apart.
+
+    The matching ladder (`benchmarks/matching_ladder.py`) uses texture, layout
+    and disp_step to grade how hard the matching is; the defaults are the
+    demo's and the paper-stand-in's scenes.
     """
 
     length: int = 1000
@@ -94,6 +110,9 @@ class SyntheticStereo:
     max_shapes: int = 10
     weak: float = 0.15
     repeat: float = 0.15
+    texture: str = "bank"
+    layout: str = "scene"
+    disp_step: float = 0.0
     disp_offset: int = 0
 
     def __post_init__(self):
@@ -109,6 +128,12 @@ class SyntheticStereo:
             raise ConfigError(f"synthetic: max_shapes must be >= 0, got {self.max_shapes}")
         if self.max_shapes > 250:
             raise ConfigError(f"synthetic: max_shapes must be <= 250, got {self.max_shapes}")
+        if self.texture not in TEXTURES:
+            raise ConfigError(f"synthetic: texture must be one of {TEXTURES}, got {self.texture!r}")
+        if self.layout not in LAYOUTS:
+            raise ConfigError(f"synthetic: layout must be one of {LAYOUTS}, got {self.layout!r}")
+        if self.disp_step < 0:
+            raise ConfigError(f"synthetic: disp_step must be >= 0, got {self.disp_step}")
         if self.disp_offset < 0:
             raise ConfigError(f"synthetic: disp_offset must be >= 0, got {self.disp_offset}")
         if not (0 <= self.weak and 0 <= self.repeat and self.weak + self.repeat <= 1):
@@ -128,6 +153,9 @@ class SyntheticStereo:
         "shapes": "max_shapes",
         "weak": "weak",
         "repeat": "repeat",
+        "texture": "texture",
+        "layout": "layout",
+        "disp_step": "disp_step",
         "disp_offset": "disp_offset",
     }
 
@@ -136,7 +164,7 @@ class SyntheticStereo:
         """Parses `LENGTH[@key=value,...]`, e.g. `64@seed=123,h=154,w=280,max_disp=64`.
 
         Keys: seed, h, w, min_disp, max_disp, photometric (0/1), shapes, weak, repeat,
-        disp_offset.
+        texture (bank/dots), layout (scene/plane), disp_step, disp_offset.
         """
         head, _, tail = spec.strip().partition("@")
         try:
@@ -228,6 +256,8 @@ def _parse_field(kind: Any, text: str) -> Any:
         raise ValueError(f"'{text}' is not a boolean")
     if "None" in kind and text.lower() == "none":
         return None
+    if kind == "str":
+        return text
     if kind.startswith("int"):
         return int(text)
     return float(text)
@@ -301,6 +331,17 @@ def _texture_bank() -> dict[str, np.ndarray]:
     return out
 
 
+@functools.cache
+def _dot_field() -> np.ndarray:
+    """Random dots of _MIN_CELL px, (S, S) uint8, slightly blurred: hard binary
+    edges would alias under the views' sub-pixel warps (twice the resampling
+    error of the texture bank)."""
+    rng = np.random.default_rng(_BANK_SEED + 1)
+    cells = rng.random((_BANK_SIZE // _MIN_CELL,) * 2) < 0.5
+    dots = np.repeat(np.repeat(cells, _MIN_CELL, 0), _MIN_CELL, 1)
+    return cv2.GaussianBlur((dots * 255).astype(np.uint8), (0, 0), 0.8)
+
+
 @dataclasses.dataclass(frozen=True)
 class _Surface:
     """A planar textured layer. Coordinates (u, v) are left-image pixels."""
@@ -310,6 +351,24 @@ class _Surface:
     field: np.ndarray  # (S, S) uint8 texture field t
     tex_affine: np.ndarray  # (2, 3): field coords = tex_affine @ (u, v, 1)
     palette: np.ndarray  # (256, 1, 3) uint8 lookup table t -> rgb
+
+
+def _dot_picker(rng: np.random.Generator):
+    """One dot mapping and palette for the whole scene: every surface looks the
+    same, so only the views' offsets tell surfaces apart."""
+    theta = rng.uniform(0, 2 * np.pi)
+    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    offset = rng.uniform(0, _BANK_SIZE, size=(2, 1))
+    tex_affine = np.hstack([rot, offset]).astype(np.float64)
+    c1 = rng.uniform(0, 96, size=3)
+    c2 = rng.uniform(160, 255, size=3)
+    t = np.arange(256)[:, None] / 255
+    palette = np.clip(c1 + t * (c2 - c1) + 0.5, 0, 255).astype(np.uint8)[:, None, :]
+
+    def pick(rng, polygon, plane, size, cfg) -> _Surface:
+        return _Surface(polygon, plane, _dot_field(), tex_affine, palette)
+
+    return pick
 
 
 def _pick_surface(
@@ -406,10 +465,18 @@ def _make_surfaces(
     def rect(u0, v0, u1, v1):
         return np.array([[u0, v0], [u1, v0], [u1, v1], [u0, v1]], np.float64)
 
-    # Background: far, nearly fronto-parallel, covers everything.
+    pick = _dot_picker(rng) if cfg.texture == "dots" else _pick_surface
     box = (-1.0, -1.0, cw + 1.0, h + 1.0)
+    if cfg.layout == "plane":
+        if cfg.disp_step > 0:
+            d = rng.choice(np.arange(lo, hi + 1e-6, cfg.disp_step))
+        else:
+            d = rng.uniform(lo, hi)
+        return [pick(rng, rect(*box), (float(d), 0.0, 0.0), size, cfg)]
+
+    # Background: far, nearly fronto-parallel, covers everything.
     plane = _fit_plane(rng, box, norm(rng.uniform(0.0, 0.25)), lo, norm(0.4), 0.1 * span / size)
-    surfaces = [_pick_surface(rng, rect(*box), plane, size, cfg)]
+    surfaces = [pick(rng, rect(*box), plane, size, cfg)]
 
     # Ground plane: disparity grows towards the bottom of the image.
     if rng.random() < 0.4:
@@ -419,7 +486,7 @@ def _make_surfaces(
         c = (d_bottom - d_top) / max(h - v_h, 1)
         b = rng.uniform(-0.05, 0.05) * span / w
         plane = (float(d_top - c * v_h - b * cw / 2), float(b), float(c))
-        surfaces.append(_pick_surface(rng, rect(-1.0, v_h, cw + 1.0, h + 1.0), plane, size, cfg))
+        surfaces.append(pick(rng, rect(-1.0, v_h, cw + 1.0, h + 1.0), plane, size, cfg))
 
     # Foreground shapes at random depths, biased towards the camera.
     n_shapes = int(rng.integers(cfg.max_shapes // 3, cfg.max_shapes + 1))
@@ -428,7 +495,7 @@ def _make_surfaces(
         pts = _shape(rng, radius) + (rng.uniform(-0.05, 1.05) * cw, rng.uniform(-0.05, 1.05) * h)
         box = (*pts.min(0), *pts.max(0))
         plane = _fit_plane(rng, box, norm(rng.uniform(0.05, 1.0) ** 0.7), lo, hi, 0.6 * span / size)
-        surfaces.append(_pick_surface(rng, pts, plane, size, cfg))
+        surfaces.append(pick(rng, pts, plane, size, cfg))
     return surfaces
 
 

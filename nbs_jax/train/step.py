@@ -14,6 +14,7 @@ A batch is a dict of arrays with a leading batch axis: `left`, `right`
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -23,6 +24,7 @@ import jax.numpy as jnp
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from nbs_jax import routing
 from nbs_jax.config import ConfigDict
 from nbs_jax.errors import ConfigError
 from nbs_jax.losses import total_loss, valid_mask
@@ -67,19 +69,43 @@ def _gt_mean(batch: Batch, signed: bool = False) -> jax.Array:
 
 
 def make_loss_fn(model: NBS, config: ConfigDict) -> Callable[..., tuple[jax.Array, Metrics]]:
+    """`loss_fn(params, batch, rng, step) -> (loss, terms)`: the paper's loss, plus
+    the attention auxiliary loss (`loss.attention_aux`, a from-scratch training
+    aid, nbs_jax.routing) when its weight is > 0."""
+    aux = config.loss.attention_aux
+    use_aux = float(aux.weight) > 0
     signed = model.decoder.output == "signed"  # supervise negative gt too
+    if use_aux:  # sow the global blocks' q and k; the parameters do not change
+        options = dataclasses.replace(model.encoder.options, capture_qk=True)
+        model = model.clone(encoder=model.encoder.clone(options=options))
 
-    def loss_fn(params: Any, batch: Batch, rng: jax.Array) -> tuple[jax.Array, Metrics]:
-        pred = model.apply(
+    def loss_fn(
+        params: Any, batch: Batch, rng: jax.Array, step: jax.Array
+    ) -> tuple[jax.Array, Metrics]:
+        left, right = as_images(batch["left"]), as_images(batch["right"])
+        out = model.apply(
             {"params": params},
-            as_images(batch["left"]),
-            as_images(batch["right"]),
+            left,
+            right,
             rngs={"dropout": rng},
+            mutable=["intermediates"] if use_aux else False,
         )
+        pred, state = out if use_aux else (out, None)
         loss, terms = total_loss(
             pred, batch["disparity"], batch["valid"], config.loss, signed=signed
         )
-        return loss, {**terms, "gt_disparity_mean": _gt_mean(batch, signed)}
+        terms["gt_disparity_mean"] = _gt_mean(batch, signed)
+        if use_aux:
+            prefix = 1 + model.encoder.num_registers
+            ce = jnp.mean(jnp.stack([
+                routing.attention_aux_loss(qk, batch["disparity"], batch["valid"],
+                                           model.encoder.patch_size, prefix, aux.head)
+                for qk in routing.captured_qk(state["intermediates"]).values()
+            ]))  # fmt: skip
+            weight = routing.aux_weight(aux, step)
+            loss = loss + weight * ce
+            terms.update(loss=loss, attention_aux=ce, attention_aux_weight=weight)
+        return loss, terms
 
     return loss_fn
 
@@ -99,17 +125,17 @@ def _microbatches(batch: Batch, k: int, mesh: Mesh, rules: partitioning.Rules) -
     return {key: split(batch[key]) for key in TRAIN_KEYS}
 
 
-def _grads(loss_fn, params, batch, rng, k, mesh, rules, param_shardings):
+def _grads(loss_fn, params, batch, rng, step, k, mesh, rules, param_shardings):
     """Mean loss terms and mean gradients over k microbatches."""
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
     if k == 1:
-        (_, terms), grads = grad_fn(params, batch, rng)
+        (_, terms), grads = grad_fn(params, batch, rng, step)
         return terms, grads
 
     def body(carry, xs):
         grad_sum, term_sum = carry
         i, micro = xs
-        (_, terms), grads = grad_fn(params, micro, jax.random.fold_in(rng, i))
+        (_, terms), grads = grad_fn(params, micro, jax.random.fold_in(rng, i), step)
         grads = jax.tree.map(lambda g: g.astype(jnp.float32), grads)
         return (
             jax.tree.map(jnp.add, grad_sum, grads),
@@ -121,7 +147,9 @@ def _grads(loss_fn, params, batch, rng, k, mesh, rules, param_shardings):
     zeros = jax.lax.with_sharding_constraint(
         jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params), param_shardings
     )
-    _, term_shapes = jax.eval_shape(loss_fn, params, jax.tree.map(lambda x: x[0], micro), rng)
+    _, term_shapes = jax.eval_shape(
+        loss_fn, params, jax.tree.map(lambda x: x[0], micro), rng, step
+    )
     term_zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), term_shapes)
     (grad_sum, term_sum), _ = jax.lax.scan(body, (zeros, term_zeros), (jnp.arange(k), micro))
     scale = 1.0 / k
@@ -151,7 +179,7 @@ def make_train_step(
         rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
         with nn.logical_axis_rules(rules):
             terms, grads = _grads(
-                loss_fn, state.params, batch, rng, k, mesh, rules, shardings.params
+                loss_fn, state.params, batch, rng, state.step, k, mesh, rules, shardings.params
             )
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)

@@ -1,0 +1,289 @@
+"""Does the tiny NBS learn to match? Short trainings on graded data, one table.
+
+    python benchmarks/matching_ladder.py [--rungs D0/base,D0/mimetic ...] [--steps 300]
+
+Each rung trains `configs/demo_cpu.py`'s model (its from-scratch options
+reset to off, then the rung's own) through the real train loop
+(grain pipeline, Muon-AdamW, `nbs_jax.train.loop.train`) on one data variant
+of the procedural source with a set of from-scratch options, then scores 64
+held-out pairs (seed 1000003; training uses seed 0). Data, easiest first:
+
+- D0: random dots, the right view a constant shift of the left by 1, 2 or 3
+  whole patches (8, 16, 24 px; a shift of 0 would be invalid ground truth);
+- D1: random dots, a constant continuous shift in [1, 16] px (sub-patch);
+- D2: layered random-dot stereograms: the demo's scene layouts, every surface
+  the same dot texture, so one view alone holds no depth cue;
+- D3: the demo's procedural scenes, without augmentation or photometric
+  differences;
+- demo: the demo's data as it trains (augmentation, photometric differences).
+
+Columns: held-out EPE of the model, of the constant predictor (the mean
+training disparity) and of StereoSGBM (the demo's parameters, holes filled),
+and routing: the attention mass that the left patch tokens of the first
+global block put on their ground-truth right tokens (best head; the
+interpolated pair of tokens, `nbs_jax.routing`), as a multiple of chance
+(1 / number of keys). `fusion` rungs are the early-fusion diagnostic (both
+views on channels in one patch embedding): not NBS, a bound on what decoder,
+data and budget reach once routing is trivial; they have no routing figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nbs_jax import demo, routing
+from nbs_jax.config import ConfigDict, apply_overrides, load_config
+from nbs_jax.data.synthetic import SyntheticStereo
+from nbs_jax.model import build_model
+from nbs_jax.train.loop import train
+
+H, W = 64, 128
+EVAL_SEED = 1_000_003
+COMMON = f"h={H},w={W},photometric=0"
+DATA = {
+    "D0": f"layout=plane,texture=dots,min_disp=8,max_disp=24,disp_step=8,{COMMON}",
+    "D1": f"layout=plane,texture=dots,min_disp=1,max_disp=16,{COMMON}",
+    "D2": f"texture=dots,min_disp=1,max_disp=16,{COMMON}",
+    "D3": f"min_disp=1,max_disp=16,{COMMON}",
+    "demo": "",  # the config's own data, augmentation on
+}
+# Trained on D3 and D2 half and half, scored on D3: random-dot pairs hold no
+# monocular cue, so only matching lowers their loss.
+MIXED = {"D3+D2": ("D3", "D2")}
+OPTIONS = {
+    "base": [],
+    "pos1": ["model.init.pos_embed_std=1.0", "model.init.view_embed_std=1.0"],
+    "mimetic": ["model.init.mimetic_qk=1.0", "model.init.mimetic_vo=0.5"],
+    "mim+pos1": [
+        "model.init.mimetic_qk=1.0",
+        "model.init.mimetic_vo=0.5",
+        "model.init.pos_embed_std=1.0",
+        "model.init.view_embed_std=1.0",
+    ],
+    "rope": ["model.rope=true", "model.init.view_embed_std=1.0"],
+    "rope+mim": [
+        "model.rope=true",
+        "model.init.view_embed_std=1.0",
+        "model.init.mimetic_qk=1.0",
+        "model.init.mimetic_vo=0.5",
+    ],  # fmt: skip
+    "qknorm+rope+mim": [
+        "model.qk_norm=true",
+        "model.rope=true",
+        "model.init.view_embed_std=1.0",
+        "model.init.mimetic_qk=1.0",
+        "model.init.mimetic_vo=0.5",
+    ],  # fmt: skip
+    "aux": ["loss.attention_aux.weight=1.0"],
+    "aux+pos1": [
+        "loss.attention_aux.weight=1.0",
+        "model.init.pos_embed_std=1.0",
+        "model.init.view_embed_std=1.0",
+    ],  # fmt: skip
+    "aux+rope+mim": [
+        "loss.attention_aux.weight=1.0",
+        "model.rope=true",
+        "model.init.view_embed_std=1.0",
+        "model.init.mimetic_qk=1.0",
+        "model.init.mimetic_vo=0.5",
+    ],  # fmt: skip
+    "aux+rope+mim+pos1": [
+        "loss.attention_aux.weight=1.0",
+        "model.rope=true",
+        "model.init.pos_embed_std=1.0",
+        "model.init.view_embed_std=1.0",
+        "model.init.mimetic_qk=1.0",
+        "model.init.mimetic_vo=0.5",
+    ],  # fmt: skip
+    "aux+mim+pos1": [
+        "loss.attention_aux.weight=1.0",
+        "model.init.pos_embed_std=1.0",
+        "model.init.view_embed_std=1.0",
+        "model.init.mimetic_qk=1.0",
+        "model.init.mimetic_vo=0.5",
+    ],  # fmt: skip
+    "aux+rope+mim+sincos": ["loss.attention_aux.weight=1.0", "model.rope=true",
+                            "model.init.pos_embed=sincos", "model.init.pos_embed_std=1.0",
+                            "model.init.view_embed_std=1.0", "model.init.mimetic_qk=1.0",
+                            "model.init.mimetic_vo=0.5"],  # fmt: skip
+    "fusion": ["model.early_fusion=true"],
+}
+DEFAULT_RUNGS = (
+    "D0/base D0/mim+pos1 D0/rope+mim D0/aux+rope+mim D0/fusion "
+    "D1/rope+mim D1/aux+rope+mim D1/fusion "
+    "D2/base D2/rope+mim D2/aux+rope+mim D2/fusion "
+    "D3/aux+rope+mim D3/fusion"
+).split()
+
+
+# The demo config's from-scratch choices, undone so that each rung names all of
+# its options ("base" is the demo's model with every option off).
+RESET = [
+    "model.rope=false",
+    "model.qk_norm=false",
+    "model.early_fusion=false",
+    "model.init.pos_embed=normal",
+    "model.init.pos_embed_std=0.02",
+    "model.init.view_embed_std=0.02",
+    "model.init.mimetic_qk=0.0",
+    "model.init.mimetic_vo=0.0",
+    "loss.attention_aux.weight=0.0",
+    "loss.attention_aux.decay_steps=0",
+]
+
+
+def rung_config(rung: str, steps: int, extra: list[str]) -> ConfigDict:
+    data, _, option = rung.partition("/")
+    if data not in {**DATA, **MIXED} or option not in OPTIONS:
+        raise SystemExit(
+            f"unknown rung {rung!r}: data in {[*DATA, *MIXED]}, options in {list(OPTIONS)}"
+        )
+    parts = MIXED.get(data, (data,))
+    config = load_config("demo_cpu")
+    overrides = [
+        f"train.steps={steps}",
+        f"optim.total_steps={steps}",
+        f"optim.warmup_steps={min(50, steps // 6)}",
+        "eval.every=0",
+        f"checkpoint.every={steps}",
+        "checkpoint.keep=1",
+        "train.progress_bar=false",
+        "train.tensorboard=false",
+        f"train.log_every={max(steps // 6, 1)}",
+    ]
+    if DATA[parts[0]]:
+        overrides += ["data.augment.enabled=false"]
+    config = apply_overrides(config, RESET + overrides + OPTIONS[option] + extra)
+    if DATA[parts[0]]:
+        with config.unlocked():
+            config.data.train = tuple(
+                (f"synthetic:100000@seed=0,{DATA[p]}", 1.0 / len(parts)) for p in parts
+            )
+            config.eval.data = f"synthetic:64@seed={EVAL_SEED},{DATA[parts[0]]}"
+    return config
+
+
+def heldout(config: ConfigDict, n: int) -> list[dict]:
+    spec = config.eval.data.split(":", 1)[1]
+    source = SyntheticStereo.from_spec(spec)
+    return [source[i] for i in range(min(n, len(source)))]
+
+
+def epe(pred: np.ndarray, sample: dict) -> float:
+    mask = sample["valid"] & np.isfinite(sample["disparity"]) & (sample["disparity"] > 0)
+    return float(np.abs(pred - sample["disparity"])[mask].mean())
+
+
+def score(config: ConfigDict, params, samples: list[dict]) -> dict[str, float]:
+    model = build_model(config)
+    capture = not config.model.early_fusion
+    if capture:
+        options = model.encoder.options.__class__(
+            **{**model.encoder.options.__dict__, "capture_qk": True}
+        )
+        model = model.clone(encoder=model.encoder.clone(options=options))
+    prefix = 1 + model.encoder.num_registers
+    patch = model.encoder.patch_size
+
+    @jax.jit
+    def forward(params, left, right, disp, valid):
+        if not capture:
+            return model.apply({"params": params}, left, right), jnp.zeros(()), jnp.zeros(())
+        pred, state = model.apply({"params": params}, left, right, mutable=["intermediates"])
+        first = next(iter(routing.captured_qk(state["intermediates"]).values()))
+        mass, chance = routing.routing_mass(first, disp, valid, patch, prefix)
+        return pred, mass.max(), chance
+
+    errors, masses, chance = [], [], 1.0
+    for i in range(0, len(samples), 16):
+        chunk = samples[i : i + 16]
+        batch = {key: np.stack([s[key] for s in chunk]) for key in chunk[0] if key != "meta"}
+        left, right = (batch[k].astype(np.float32) / 255 for k in ("left", "right"))
+        pred, mass, chance = forward(params, left, right, batch["disparity"], batch["valid"])
+        errors += [epe(p, s) for p, s in zip(np.asarray(pred), chunk, strict=True)]
+        masses.append(float(mass) * len(chunk))
+    constant = demo.mean_training_disparity(config, scenes=128)
+    lo, hi = SyntheticStereo.from_spec(config.eval.data.split(":", 1)[1]).disparity_range
+    sgbm = demo.SGBMParams.for_range(lo, hi)
+    sgbm_epe = [epe(demo.fill_background(demo.sgbm_disparity(s["left"], s["right"], sgbm)), s)
+                for s in samples]  # fmt: skip
+    return {
+        "epe": float(np.mean(errors)),
+        "constant": float(
+            np.mean([epe(np.full_like(s["disparity"], constant), s) for s in samples])
+        ),  # fmt: skip
+        "sgbm": float(np.mean(sgbm_epe)),
+        "routing": (sum(masses) / len(samples)) / float(chance) if capture else float("nan"),
+    }
+
+
+def run_rung(rung: str, steps: int, extra: list[str], samples: int) -> dict:
+    config = rung_config(rung, steps, extra)
+    with tempfile.TemporaryDirectory(prefix="ladder_") as workdir:
+        t = time.perf_counter()
+        state = train(config, workdir)
+        seconds = time.perf_counter() - t
+        records = [
+            json.loads(x) for x in (Path(workdir) / "metrics.jsonl").read_text().splitlines() if x
+        ]
+    losses = [r["l1"] for r in records if "l1" in r]
+    result = score(config, state.params, heldout(config, samples))
+    return {"rung": rung, "steps": steps, "seconds": seconds, "train_l1": losses[-1], **result}
+
+
+def format_row(r: dict) -> str:
+    ratio = r["epe"] / r["constant"]
+    routing_text = "    -" if np.isnan(r["routing"]) else f"{r['routing']:5.1f}x"
+    return (
+        f"{r['rung']:<22} {r['steps']:>5} {r['epe']:>7.2f} {r['constant']:>8.2f} {ratio:>7.2f} "
+        f"{r['sgbm']:>6.2f} {routing_text:>8} {r['train_l1']:>7.2f} {r['seconds']:>6.0f}"
+    )
+
+
+HEADER = (
+    f"{'rung':<22} {'steps':>5} {'EPE':>7} {'constant':>8} {'/const':>7} {'SGBM':>6} "
+    f"{'routing':>8} {'trainL1':>7} {'sec':>6}"
+)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rungs", default=",".join(DEFAULT_RUNGS))
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--samples", type=int, default=64, help="held-out pairs per rung")
+    parser.add_argument("--set", action="append", default=[], help="extra override, every rung")
+    parser.add_argument("--json", default="", help="append each rung's result to this JSONL")
+    parser.add_argument("--table", nargs="*", default=None,
+                        help="only print the table of rungs recorded in these JSONL files")  # fmt: skip
+    args = parser.parse_args()
+    if args.table is not None:
+        rows = [json.loads(line) for f in args.table for line in open(f) if line.strip()]
+        print(HEADER)
+        for row in rows:
+            print(format_row(row))
+        return
+    print(f"devices: {jax.devices()}; {args.steps} steps per rung; extra {args.set}")
+    rows = []
+    for rung in args.rungs.split(","):
+        row = run_rung(rung.strip(), args.steps, args.set, args.samples)
+        rows.append(row)
+        print(HEADER if len(rows) == 1 else "", flush=True)
+        print(format_row(row), flush=True)
+        if args.json:
+            with open(args.json, "a") as f:
+                f.write(json.dumps({**row, "set": args.set}) + "\n")
+    print("\n" + HEADER)
+    for row in rows:
+        print(format_row(row))
+
+
+if __name__ == "__main__":
+    main()
