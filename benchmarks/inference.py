@@ -9,6 +9,10 @@ Speed: ViT-tiny NBS (configs/nbs_tiny.py, random weights) through `Predictor`,
 the path `nbs predict` takes. `forward` is the compiled executable alone on
 native-size inputs; `end-to-end` adds host conversion, sizing and its undo.
 Each figure is the median of `--repeats` timed calls after one warm-up call.
+With jax2onnx and onnxruntime installed (`.[onnx]`), the same weights are
+exported to ONNX (fp32, dynamic batch) and onnxruntime's CPU session is timed
+at every batch size of the sweep, in the same process (`runtime` ort; its
+`forward` is `session.run` on the same float32 inputs; `--skip-onnx`).
 
 Memory: a small all-global model (width 64, 2 heads, 2 layers, so attention
 dominates) at joint token counts N = 2 * (H/14) * (W/14). Every (attention, N)
@@ -100,7 +104,7 @@ def speed(args: argparse.Namespace) -> None:
     runs += [(1, native, d) for d in args.dtypes if d != "fp32"]
     print(f"\n== speed: {SPEED_CONFIG} (ViT-tiny), {jax.devices()[0].platform}, "
           f"median of {args.repeats} ==")  # fmt: skip
-    header = f"{'batch':>5} {'resolution':>10} {'dtype':>5} {'forward ms':>11} "
+    header = f"{'runtime':>7} {'batch':>5} {'resolution':>10} {'dtype':>5} {'forward ms':>11} "
     header += f"{'ms / pair':>10} {'pairs/s':>8} {'e2e pairs/s':>12}"
     print(header)
     forwards = {d: model_forward(config, dtype=d) for d in {r[2] for r in runs}}
@@ -113,9 +117,39 @@ def speed(args: argparse.Namespace) -> None:
         right = rng.integers(0, 256, (batch, h, w, 3), np.uint8)
         t_forward, t_e2e = time_predictor(predictor, left, right, args.repeats)
         print(
-            f"{batch:>5} {f'{h}x{w}':>10} {dtype:>5} {1e3 * t_forward:>11.1f} "
+            f"{'xla':>7} {batch:>5} {f'{h}x{w}':>10} {dtype:>5} {1e3 * t_forward:>11.1f} "
             f"{1e3 * t_forward / batch:>10.1f} {batch / t_forward:>8.2f} {batch / t_e2e:>12.2f}"
         )
+    if not args.skip_onnx:
+        onnx_rows(config, params, native, args)
+
+
+def onnx_rows(config, params, native: tuple[int, int], args: argparse.Namespace) -> None:
+    """The fp32 batch sweep at the native resolution through onnxruntime (CPU)."""
+    import tempfile
+
+    try:
+        from nbs_jax.inference import onnx_export
+
+        onnx_export._require_converter()
+        import onnxruntime
+    except Exception as e:  # any missing piece skips the rows, with the reason
+        print(f"{'ort':>7}   skipped: {e}")
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        path = onnx_export.export_onnx(config, params, f"{tmp}/model.onnx", resolution=native)[0]
+        seconds = time.perf_counter() - start
+        session = onnx_export.ort_session(path)
+    rng = np.random.default_rng(0)
+    h, w = native
+    for batch in args.batches:
+        x, y = rng.uniform(0, 1, (2, batch, h, w, 3)).astype(np.float32)
+        feed = {"left": x, "right": y}
+        t = median_seconds(lambda feed=feed: session.run(None, feed), args.repeats)
+        print(f"{'ort':>7} {batch:>5} {f'{h}x{w}':>10} {'fp32':>5} {1e3 * t:>11.1f} "
+              f"{1e3 * t / batch:>10.1f} {batch / t:>8.2f} {'-':>12}")  # fmt: skip
+    print(f"(onnxruntime {onnxruntime.__version__}, CPU provider; export took {seconds:.1f} s)")
 
 
 # --------------------------------------------------------------------------- memory
@@ -231,6 +265,7 @@ def main() -> None:
     parser.add_argument("--block-size", type=int, default=512)
     parser.add_argument("--skip-speed", action="store_true")
     parser.add_argument("--skip-memory", action="store_true")
+    parser.add_argument("--skip-onnx", action="store_true", help="no onnxruntime rows")
     parser.add_argument("--child", nargs=2, metavar=("ATTENTION", "TOKENS"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:

@@ -14,6 +14,7 @@ knowing the optimizer, and a converted encoder is a checkpoint like any other.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -44,12 +45,39 @@ def find_checkpoint(path: str | Path) -> tuple[Path, int]:
     return p, steps[-1]
 
 
+class _DropReadOnlyNotice(logging.Filter):
+    """orbax's CheckpointManager logs `WARNING:absl:Given directory is read
+    only=...` whenever it is opened with read_only=True, which is how we open
+    checkpoints to read them; users take it for a fault. Only that record goes."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Given directory is read only")
+
+
+_READ_ONLY_NOTICE = _DropReadOnlyNotice()
+
+
 def manager(root: str | Path, **options: Any) -> ocp.CheckpointManager:
-    if options.get("read_only"):
-        options.update(create=False, save_interval_steps=0)
-    return ocp.CheckpointManager(
-        Path(root).expanduser().resolve(), options=ocp.CheckpointManagerOptions(**options)
-    )
+    root = Path(root).expanduser().resolve()
+    if not options.get("read_only"):
+        return ocp.CheckpointManager(root, options=ocp.CheckpointManagerOptions(**options))
+    options.update(create=False, save_interval_steps=0)
+    absl_logger = logging.getLogger("absl")
+    absl_logger.addFilter(_READ_ONLY_NOTICE)
+    try:
+        return ocp.CheckpointManager(root, options=ocp.CheckpointManagerOptions(**options))
+    finally:
+        absl_logger.removeFilter(_READ_ONLY_NOTICE)
+
+
+def restore_items(root: Path, step: int, **items: Any) -> dict[str, Any]:
+    """Restores the named items of one saved step, e.g. `params=StandardRestore()`.
+
+    Reading needs no CheckpointManager (which would also log its read-only
+    notice): a Checkpointer over the step directory restores the same items.
+    """
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as checkpointer:
+        return checkpointer.restore(root / str(step), args=ocp.args.Composite(**items))
 
 
 def save_checkpoint(
@@ -80,13 +108,11 @@ def save_checkpoint(
 
 def load_config_from_checkpoint(path: str | Path) -> ConfigDict:
     root, step = find_checkpoint(path)
-    with manager(root, read_only=True) as mngr:
-        try:
-            data = mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
-        except Exception as e:  # orbax raises many types for a missing/corrupt item
-            raise CheckpointError(
-                f"cannot read the config of checkpoint {root / str(step)}: {e}"
-            ) from e
+    try:
+        data = restore_items(root, step, config=ocp.args.JsonRestore())
+    except Exception as e:  # orbax raises many types for a missing/corrupt item
+        where = root / str(step)
+        raise CheckpointError(f"cannot read the config of checkpoint {where}: {e}") from e
     config = config_from_dict(data["config"])
     return config
 
@@ -118,13 +144,10 @@ def load_checkpoint(path: str | Path, config: ConfigDict | None = None) -> tuple
     root, step = find_checkpoint(path)
     config = config or load_config_from_checkpoint(path)
     expected = nn.unbox(abstract_params(config))
-    with manager(root, read_only=True) as mngr:
-        try:
-            restored = mngr.restore(
-                step, args=ocp.args.Composite(params=ocp.args.StandardRestore())
-            )
-        except Exception as e:
-            raise CheckpointError(f"cannot restore params from {root / str(step)}: {e}") from e
+    try:
+        restored = restore_items(root, step, params=ocp.args.StandardRestore())
+    except Exception as e:
+        raise CheckpointError(f"cannot restore params from {root / str(step)}: {e}") from e
     params = jax.tree.map(np.asarray, restored["params"])
     check_tree_matches(expected, params, f"checkpoint {root / str(step)}")
     return config, params

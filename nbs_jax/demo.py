@@ -348,11 +348,28 @@ def _number(value: Any) -> str:
 # --------------------------------------------------------------------------- figures
 
 
+FIGURE_TILE_WIDTH = 384  # tiles are upscaled (nearest neighbour) to at least this width
+ERROR_RANGE = 4.0  # px: the error maps' colour scale runs from 0 to this (and above)
+
+
 def _label(image: np.ndarray, text: str) -> np.ndarray:
     """`image` (RGB uint8) with a caption strip on top."""
-    strip = np.full((14, image.shape[1], 3), 255, np.uint8)
-    cv2.putText(strip, text, (2, 11), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    scale = image.shape[1] / 256  # the text grows with the tile
+    height = int(round(14 * max(scale, 1.0)))
+    strip = np.full((height, image.shape[1], 3), 255, np.uint8)
+    font = 0.35 * max(scale, 1.0)
+    cv2.putText(strip, text, (2, height - 3), cv2.FONT_HERSHEY_SIMPLEX, font, (0, 0, 0), 1,
+                cv2.LINE_AA)  # fmt: skip
     return np.concatenate([strip, image], axis=0)
+
+
+def error_map(prediction: np.ndarray, gt: np.ndarray, limit: float = ERROR_RANGE) -> np.ndarray:
+    """|prediction - gt| as inferno RGB uint8 over [0, limit] px (black = exact,
+    yellow = limit or more; non-finite predictions are yellow too)."""
+    err = np.abs(prediction.astype(np.float64) - gt)
+    scaled = np.where(np.isfinite(err), np.clip(err / limit, 0.0, 1.0), 1.0)
+    gray = np.round(scaled * 255).astype(np.uint8)
+    return cv2.cvtColor(cv2.applyColorMap(gray, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
 
 
 def write_pair_figures(
@@ -361,30 +378,41 @@ def write_pair_figures(
     out_dir: Path,
     count: int = FIGURE_PAIRS,
 ) -> list[Path]:
-    """`pairNN_color.png`: left view, ground truth, model, SGBM, on one colour
-    scale (turbo over the ground truth's robust range; near is red)."""
+    """`pairNN_color.png`: left view, ground truth, model, the model's error,
+    SGBM, SGBM's error. Disparities share one colour scale (turbo over the
+    ground truth's robust range; near is red), errors another (inferno over
+    0..ERROR_RANGE px). The 64x128 tiles are upscaled by an integer factor with
+    nearest-neighbour sampling, so each pixel stays a visible block."""
     from nbs_jax.inference.predictor import COLOR_PERCENTILES, colorize
 
     source, _ = eval_source(config)
     paths = []
     for i in range(min(count, len(source))):
         sample = source[i]
-        maps = {"ground truth": sample["disparity"]}
+        gt = sample["disparity"]
+        maps = {"ground truth": gt}
         maps.update({name: predictors[name](sample) for name in ("model", "sgbm")})
         # One colorize call over the side-by-side maps, clipped to the ground
         # truth's robust range (which the clipped ground truth spans), gives
         # them one scale.
-        gt = sample["disparity"]
         lo, hi = np.percentile(gt, COLOR_PERCENTILES)
         stacked = np.concatenate([np.clip(m, lo, hi) for m in maps.values()], axis=1)
         coloured = colorize(stacked, np.isfinite(stacked), percentiles=(0.0, 100.0))
-        tiles = [_label(sample["left"], "left view")]
         w = gt.shape[1]
+        tiles = {"left view": sample["left"]}
         for k, name in enumerate(maps):
-            tile = coloured[:, k * w : (k + 1) * w]
-            tiles.append(_label(tile, name))
+            tiles[name] = coloured[:, k * w : (k + 1) * w]
+            if name != "ground truth":
+                tiles[f"{name} |error| 0-{ERROR_RANGE:g} px"] = error_map(maps[name], gt)
+        factor = max(1, -(-FIGURE_TILE_WIDTH // w))  # ceil
+        row = [
+            _label(cv2.resize(t, None, fx=factor, fy=factor, interpolation=cv2.INTER_NEAREST), n)
+            for n, t in tiles.items()
+        ]
+        gap = np.full((row[0].shape[0], 4, 3), 255, np.uint8)
+        figure = np.concatenate([x for tile in row for x in (tile, gap)][:-1], axis=1)
         path = out_dir / f"pair{i:02d}_color.png"
-        cv2.imwrite(str(path), cv2.cvtColor(np.concatenate(tiles, axis=1), cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(path), cv2.cvtColor(figure, cv2.COLOR_RGB2BGR))
         paths.append(path)
     return paths
 

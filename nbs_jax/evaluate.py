@@ -6,7 +6,11 @@ sample's original size, and scores it with `nbs_jax.metrics`. The predictor is
 a plain function so that the runner knows nothing about models: `nbs eval
 --checkpoint` wraps `nbs_jax.inference.Predictor`, `--predictions` wraps a
 `PredictionFolder` of files another method wrote. (It takes the whole sample,
-not just the two images, because files are matched to scenes by name.)
+not just the two images, because files are matched to scenes by name.) It may
+return `{"disparity": ..., "confidence": ...}` instead of the disparity alone;
+then each scene also gets the sparsification curves of its errors ranked by
+the confidence, beside the oracle's and a random ranking's
+(`metrics.sparsification`), and the result a `sparsification` block.
 
 Each scene's record, holding the poolable sums and its metrics, is appended
 to a JSONL file and flushed as soon as it is scored, so a crash loses nothing
@@ -37,7 +41,8 @@ BLOCKS = ("all", "noc", "depth", "mono")
 PREDICTION_FORMATS = (".pfm", ".npy", ".png")
 KITTI_PNG_SCALE = 256.0  # 16-bit PNG disparity = round(d * 256), 0 = no prediction
 
-PredictFn = Callable[[Mapping[str, Any]], np.ndarray]
+# sample -> disparity, or -> {"disparity": ..., "confidence": ...} (higher = more trusted)
+PredictFn = Callable[[Mapping[str, Any]], np.ndarray | Mapping[str, np.ndarray]]
 
 
 # --------------------------------------------------------------------------- predictions on disk
@@ -128,13 +133,20 @@ def score_sample(
     *,
     mode: str = "stereo",
     nonfinite: str = "error",
+    confidence: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """Sums and metrics of one scene: `all`, `noc`, and `depth` (stereo) or `mono`."""
+    """Sums and metrics of one scene: `all`, `noc`, and `depth` (stereo) or `mono`;
+    with a `confidence` map, its sparsification on the `all` pixels."""
     prediction = np.asarray(prediction)
     gt = sample["disparity"]
     if prediction.shape != gt.shape:
         raise InputError(
             f"prediction for {_describe(sample)} has shape {prediction.shape}, "
+            f"ground truth {gt.shape}"
+        )
+    if confidence is not None and np.shape(confidence) != gt.shape:
+        raise InputError(
+            f"confidence for {_describe(sample)} has shape {np.shape(confidence)}, "
             f"ground truth {gt.shape}"
         )
     sums: dict[str, Any] = metrics.stereo_sums(
@@ -161,7 +173,30 @@ def score_sample(
     record["metrics"] = {
         block: None if s is None else metrics.metrics_from_sums(s) for block, s in sums.items()
     }
+    if confidence is not None:
+        record["sparsification"] = _sparsification(prediction, gt, region, confidence, nonfinite)
     return record
+
+
+def _sparsification(
+    prediction: np.ndarray,
+    gt: np.ndarray,
+    region: np.ndarray,
+    confidence: np.ndarray,
+    nonfinite: str,
+) -> dict[str, Any] | None:
+    """`metrics.sparsification` of the region's errors, non-finite predictions
+    treated as everywhere else (`nonfinite`): infinite errors, or left out."""
+    p = np.asarray(prediction, np.float64)[region]
+    g = np.asarray(gt, np.float64)[region]
+    c = np.asarray(confidence, np.float64)[region]
+    finite = np.isfinite(p)
+    if nonfinite == "drop":
+        p, g, c, finite = p[finite], g[finite], c[finite], finite[finite]
+    if p.size == 0:
+        return None
+    error = np.where(finite, np.abs(np.where(finite, p, 0.0) - g), np.inf)
+    return metrics.sparsification(error, c)
 
 
 def summarize(records: Sequence[Mapping[str, Any]], *, averaging: str) -> dict[str, Any]:
@@ -190,10 +225,36 @@ def summarize(records: Sequence[Mapping[str, Any]], *, averaging: str) -> dict[s
         out[block] = per_image[block] if averaging == "per_image" else pooled[block]
     out["per_image"] = per_image
     out["pooled"] = pooled
+    sparsified = [r["sparsification"] for r in scored if r.get("sparsification")]
+    if sparsified:
+        out["sparsification"] = _mean_sparsification(sparsified)
     out["per_scene"] = [
-        {"index": r["index"], "scene": r["scene"], **r["metrics"], **_alignment(r)} for r in scored
+        {"index": r["index"], "scene": r["scene"], **r["metrics"], **_alignment(r), **_aucs(r)}
+        for r in scored
     ]
     return out
+
+
+def _mean_sparsification(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Per-image sparsification averaged over the images (curves point by point)."""
+    steps = len(items[0]["curve"])
+    out: dict[str, Any] = {
+        "region": "all",
+        "images": len(items),
+        "removed": [k / steps for k in range(steps)],  # fraction removed at each point
+    }
+    for key in ("auc", "oracle_auc", "random_auc"):
+        out[key] = float(np.mean([item[key] for item in items]))
+    for key in ("curve", "oracle_curve", "random_curve"):
+        out[key] = [float(v) for v in np.mean([item[key] for item in items], axis=0)]
+    return out
+
+
+def _aucs(record: Mapping[str, Any]) -> dict[str, Any]:
+    s = record.get("sparsification")
+    if not s:
+        return {}
+    return {"sparsification": {k: s[k] for k in ("auc", "oracle_auc", "random_auc")}}
 
 
 def _alignment(record: Mapping[str, Any]) -> dict[str, Any]:
@@ -329,8 +390,12 @@ def _evaluate_one(
     try:
         sample = source[index]
         scene = str(sample["meta"]["scene"])
-        prediction = predict_fn(sample)
-        scored = score_sample(prediction, sample, mode=mode, nonfinite=nonfinite)
+        prediction, confidence = predict_fn(sample), None
+        if isinstance(prediction, Mapping):
+            prediction, confidence = prediction["disparity"], prediction.get("confidence")
+        scored = score_sample(
+            prediction, sample, mode=mode, nonfinite=nonfinite, confidence=confidence
+        )
     except NbsError as e:
         if not skip_bad:
             raise
@@ -446,9 +511,33 @@ def format_report(result: Mapping[str, Any], *, per_scene: bool = True) -> str:
     parts.append(_table(agg_rows, stereo_groups, stereo_columns))
     if depth_groups:
         parts.append(_table(agg_rows, depth_groups, depth_columns))
+    if result.get("sparsification"):
+        parts.append(format_sparsification(result["sparsification"]))
     title = (
         f"{result.get('data') or result.get('dataset') or 'dataset'} | mode {result['mode']} | "
         f"{result['scenes']} scenes, {result['skipped']} skipped | * = headline ({headline}) | "
         f"non-finite predictions: {result['nonfinite']}"
     )
     return "\n\n".join([title, *parts])
+
+
+def format_sparsification(block: Mapping[str, Any]) -> str:
+    """The AUCs of a `sparsification` block, with the curves at a few points."""
+    removed = block["removed"]
+    shown = [k for k in range(0, len(removed), max(1, len(removed) // 5))]
+    head = "removed " + " ".join(f"{removed[k] * 100:>6.0f}%" for k in shown)
+    rows = [
+        f"{label:<7} " + " ".join(f"{block[key][k]:>7.3f}" for k in shown)
+        for label, key in (("conf.", "curve"), ("oracle", "oracle_curve"),
+                           ("random", "random_curve"))
+    ]  # fmt: skip
+    return "\n".join(
+        [
+            f"Sparsification (EPE of the pixels left after removing the least confident; "
+            f"{block['region']} pixels, mean over {block['images']} images)",
+            f"AUC {block['auc']:.3f} | oracle {block['oracle_auc']:.3f} | "
+            f"random {block['random_auc']:.3f}  (lower is better; oracle <= any ranking)",
+            head,
+            *rows,
+        ]
+    )

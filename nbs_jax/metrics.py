@@ -412,3 +412,66 @@ def split_batch_sums(batch_sums: Mapping[str, Mapping[str, Any]]) -> list[dict[s
         {r: {k: float(v[i]) for k, v in sums.items()} for r, sums in host.items()}
         for i in range(size)
     ]
+
+
+# ---------------------------------------------------------------------------
+# Sparsification: how well a confidence ranks the errors.
+#
+# Remove the pixels in order of increasing confidence, 1/steps of them at a
+# time, and track the EPE of those that remain: curve[k] is the EPE after
+# removing the floor(k * n / steps) least confident pixels, k = 0 .. steps-1.
+# AUC = mean(curve), the area under the curve over the removed fraction in
+# [0, 1). The oracle ranks by the error itself (the lowest curve any ranking
+# can reach at every step); a random ranking's curve is flat at the EPE, in
+# expectation. Ties in the confidence are broken at random (seeded), so that
+# a saturated confidence does not inherit the pixels' memory order.
+
+SPARSIFICATION_STEPS = 20
+
+
+def sparsification_curve(
+    error: np.ndarray, order: np.ndarray, steps: int = SPARSIFICATION_STEPS
+) -> np.ndarray:
+    """EPE of the pixels left after removing the first floor(k n / steps) pixels
+    of `order` (indices into the flat `error`), for k = 0 .. steps-1."""
+    ranked = np.asarray(error, np.float64).reshape(-1)[order]
+    n = ranked.size
+    if n == 0:
+        raise InputError("sparsification needs at least one pixel")
+    # tail[m] = sum of ranked[m:], so the EPE after removing m pixels is tail[m] / (n - m).
+    tail = np.concatenate([np.cumsum(ranked[::-1])[::-1], [0.0]])
+    removed = (np.arange(steps) * n) // steps
+    return tail[removed] / (n - removed)
+
+
+def sparsification(
+    error: np.ndarray,
+    confidence: np.ndarray,
+    *,
+    steps: int = SPARSIFICATION_STEPS,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Sparsification curves and AUCs of one image's errors (1-D, the scored
+    region's pixels) ranked by `confidence` (same shape; higher = more
+    trusted), by the oracle and at random: {"auc", "oracle_auc", "random_auc",
+    "curve", "oracle_curve", "random_curve"}."""
+    error = np.asarray(error, np.float64).reshape(-1)
+    confidence = np.asarray(confidence, np.float64).reshape(-1)
+    if error.shape != confidence.shape:
+        raise InputError(f"{confidence.size} confidences for {error.size} errors")
+    if steps < 1:
+        raise ConfigError(f"sparsification needs at least one step, got {steps}")
+    rng = np.random.default_rng(seed)
+    tie_break = rng.permutation(error.size)
+    confidence = np.where(np.isnan(confidence), -np.inf, confidence)  # NaN: removed first
+    rankings = {
+        "": np.lexsort((tie_break, confidence)),  # least confident first
+        "oracle_": np.argsort(-error, kind="stable"),  # largest error first
+        "random_": rng.permutation(error.size),
+    }
+    out: dict[str, Any] = {}
+    for name, order in rankings.items():
+        curve = sparsification_curve(error, order, steps)
+        out[f"{name}auc"] = float(curve.mean())
+        out[f"{name}curve"] = [float(c) for c in curve]
+    return out

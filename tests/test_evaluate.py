@@ -274,6 +274,39 @@ def test_skip_bad_counts_source_errors():
         evaluate.evaluate(source[:1], lambda s: s["disparity"], mode="mono", progress=False)
 
 
+def test_confidence_gives_sparsification_beside_oracle_and_random():
+    """A predict_fn that returns a confidence: per-scene and mean AUCs; a confidence
+    that ranks the errors exactly is the oracle, one that ranks them backwards is worse
+    than random."""
+    source = _memory_source(3)
+    noise = [np.random.default_rng(i).normal(0, 1, (3, 4)).astype(np.float32) for i in range(3)]
+
+    def predictor(sign):
+        def predict(sample):
+            i = int(sample["meta"]["scene"][1:])
+            confidence = -sign * np.abs(noise[i])
+            return {"disparity": sample["disparity"] + noise[i], "confidence": confidence}
+
+        return predict
+
+    best = evaluate.evaluate(source, predictor(+1), name="mem", progress=False)
+    block = best["sparsification"]
+    assert block["images"] == 3 and block["region"] == "all" and len(block["curve"]) == 20
+    assert block["auc"] == pytest.approx(block["oracle_auc"])
+    assert block["curve"][0] == pytest.approx(best["per_image"]["all"]["epe"], rel=1e-6)
+    per_scene = [s["sparsification"]["auc"] for s in best["per_scene"]]
+    assert np.mean(per_scene) == pytest.approx(block["auc"])
+    worst = evaluate.evaluate(source, predictor(-1), name="mem", progress=False)["sparsification"]
+    assert worst["auc"] > worst["random_auc"] > worst["oracle_auc"]
+    report = evaluate.format_report(best)
+    assert f"AUC {block['auc']:.3f} | oracle {block['oracle_auc']:.3f}" in report
+    plain = evaluate.evaluate(source, lambda s: s["disparity"], progress=False)
+    assert "sparsification" not in plain and "Sparsification" not in evaluate.format_report(plain)
+    with pytest.raises(InputError, match=r"confidence for s0.png has shape \(3,\)"):
+        evaluate.evaluate(source, lambda s: {"disparity": s["disparity"], "confidence": np.ones(3)},
+                          progress=False)  # fmt: skip
+
+
 def test_command_choices_match_the_library():
     assert eval_command.MODES == evaluate.MODES
     assert eval_command.NONFINITE_MODES == metrics.NONFINITE_MODES
@@ -294,11 +327,13 @@ def test_checkpoint_mode_wires_the_predictor(dataset, tmp_path, monkeypatch):
     class Result:
         def __init__(self, disparity):
             self.disparity = disparity
+            self.confidence = np.ones_like(disparity)
 
     class FakePredictor:
         @classmethod
-        def from_checkpoint(cls, path, resolution=None, resize_mode="resize"):
+        def from_checkpoint(cls, path, resolution=None, resize_mode="resize", lr_check=False):
             calls["init"] = (path, resolution, resize_mode)
+            calls["lr_check"] = lr_check
             return cls()
 
         def __call__(self, left, right, mono=False):
@@ -321,6 +356,14 @@ def test_checkpoint_mode_wires_the_predictor(dataset, tmp_path, monkeypatch):
     assert calls["init"][1] is None and calls["mono"] == {True}
     assert "mono" in json.loads(out.read_text())
     assert _run(*argv, "--resolution", "big") == 2  # a clean error, not a traceback
+    calls.clear()
+    assert _run(*argv, "--lr-check") == 0
+    assert calls["lr_check"] is True
+    result = json.loads(out.read_text())
+    assert result["predictor"].endswith("+lr-check") and result["sparsification"]["images"] == 2
+    assert _run(*argv, "--lr-check", "--mode", "mono") == 2
+    predictions = ["--predictions", tmp_path, "--data", f"middlebury:{dataset}", "--lr-check"]
+    assert _run(*predictions) == 2
 
 
 @pytest.mark.slow

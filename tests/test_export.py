@@ -138,6 +138,16 @@ print(sorted(m for m in sys.modules if m.startswith("nbs_jax")))
     np.testing.assert_allclose(np.load(tmp_path / "out.npy"), expected, atol=1e-4)
 
 
+def test_verify_prints_the_difference(checkpoint, tmp_path, capsys):
+    argv = ["export", "--checkpoint", str(checkpoint[0]), "--platforms", "cpu", "--verify",
+            "-o", str(tmp_path / "v.jax")]  # fmt: skip
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert float(printed.split("max abs diff ")[1].split(" px")[0]) <= 1e-4, printed
+    assert main([*argv[:-2], "--platforms", "cuda", "-o", str(tmp_path / "c.jax")]) == 2
+    assert "--verify" in capsys.readouterr().err  # cannot run a CUDA-only bundle here
+
+
 def test_bad_bundles_and_options(checkpoint, tmp_path):
     _, config, params = checkpoint
     (tmp_path / "junk.jax").write_bytes(b"not a zip")

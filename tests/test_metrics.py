@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from nbs_jax import metrics
+from nbs_jax.errors import ConfigError, InputError
 
 INF, NAN = np.inf, np.nan
 
@@ -252,3 +253,51 @@ def test_batch_metrics_jax_matches_numpy():
     assert got["all"]["pooled"]["nonfinite"] == 1
     no_mask = metrics.batch_metrics_jax(pred[:1], gt[:1])
     np.testing.assert_array_equal(no_mask["all"]["count"], no_mask["noc"]["count"])
+
+
+# --------------------------------------------------------------------------- sparsification
+
+
+def test_sparsification_hand_computed():
+    error = np.array([4.0, 3.0, 2.0, 1.0])
+    perfect = metrics.sparsification(error, np.array([0.1, 0.2, 0.3, 0.4]), steps=4)
+    # Remove 0, 1, 2, 3 of the least confident: means of [4 3 2 1], [3 2 1], [2 1], [1].
+    assert perfect["curve"] == pytest.approx([2.5, 2.0, 1.5, 1.0])
+    assert perfect["auc"] == pytest.approx(1.75) == perfect["oracle_auc"]
+    worst = metrics.sparsification(error, np.array([0.4, 0.3, 0.2, 0.1]), steps=4)
+    assert worst["curve"] == pytest.approx([2.5, 3.0, 3.5, 4.0])  # [4 3 2 1], [4 3 2], [4 3], [4]
+    assert worst["auc"] == pytest.approx(3.25) and worst["oracle_auc"] == pytest.approx(1.75)
+    # Five pixels in 2 steps: remove floor(0 * 5 / 2) = 0, then floor(5 / 2) = 2.
+    curve = metrics.sparsification_curve(np.arange(5.0), np.arange(5), steps=2)
+    assert curve == pytest.approx([2.0, 3.0])
+
+
+def test_the_oracle_bounds_every_ranking_and_random_is_flat():
+    rng = np.random.default_rng(0)
+    error = rng.gamma(1.0, 2.0, 20_000)
+    epe = error.mean()
+    for trial in range(20):
+        noisy = -error + rng.normal(0, trial * 0.5, error.shape)  # from perfect to noise
+        s = metrics.sparsification(error, noisy, seed=trial)
+        assert s["oracle_auc"] <= s["auc"] + 1e-12
+        assert s["oracle_auc"] <= s["random_auc"]
+        assert np.all(np.asarray(s["oracle_curve"]) <= np.asarray(s["curve"]) + 1e-12)
+        assert s["random_auc"] == pytest.approx(epe, rel=0.03)  # flat at the EPE
+        assert np.ptp(s["random_curve"]) < 0.1 * epe
+        assert s["curve"][0] == pytest.approx(epe) == s["oracle_curve"][0]  # nothing removed
+    assert metrics.sparsification(error, -error)["auc"] == pytest.approx(s["oracle_auc"])
+    # A saturated confidence (all ties) ranks at random, not in memory order.
+    sorted_error = np.sort(error)[::-1]  # memory order would be the oracle's
+    tied = metrics.sparsification(sorted_error, np.ones_like(sorted_error))
+    assert tied["auc"] == pytest.approx(epe, rel=0.03)
+    nan_first = metrics.sparsification(np.array([5.0, 1.0]), np.array([np.nan, 0.0]), steps=2)
+    assert nan_first["curve"] == pytest.approx([3.0, 1.0])  # NaN confidence goes first
+
+
+def test_sparsification_errors():
+    with pytest.raises(InputError, match="3 confidences for 2 errors"):
+        metrics.sparsification(np.zeros(2), np.zeros(3))
+    with pytest.raises(InputError, match="at least one pixel"):
+        metrics.sparsification(np.zeros(0), np.zeros(0))
+    with pytest.raises(ConfigError, match="at least one step"):
+        metrics.sparsification(np.zeros(2), np.zeros(2), steps=0)

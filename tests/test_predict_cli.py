@@ -95,6 +95,19 @@ def test_find_pairs_in_folders_and_globs(tmp_path):
         find_pairs(str(tmp_path / "kitti/image_3"), str(tmp_path / "lr/right"))
 
 
+def test_two_files_are_named_after_the_left_image(tmp_path):
+    """Not after their folder (`probe/l.png` once gave `probe.pfm`)."""
+    cases = {("probe/l.png", "probe/r.png"): "l", ("Adirondack/im0.png", "Adirondack/im1.png"):
+             "im0", ("x/scene_L.png", "x/scene_R.png"): "scene", ("y/a.png", "y/b.png"): "a",
+             ("z/left.jpg", "z/right.jpg"): "left"}  # fmt: skip
+    for (left, right), name in cases.items():
+        touch(tmp_path, left, right)
+        pairs = find_pairs(str(tmp_path / left), str(tmp_path / right))
+        assert [(p.name, p.left.name, p.right.name) for p in pairs] == [
+            (name, Path(left).name, Path(right).name)
+        ], left
+
+
 # --------------------------------------------------------------------------- the command
 
 

@@ -205,6 +205,26 @@ def test_from_checkpoint_matches_the_live_model(tiny, tmp_path):
         Predictor.from_checkpoint(tmp_path / "nowhere")
 
 
+def test_loading_a_checkpoint_logs_no_read_only_warning(tiny, tmp_path, caplog):
+    """orbax's `WARNING:absl:Given directory is read only=...` on every load read as a
+    fault; other absl warnings still come through."""
+    import logging
+
+    from nbs_jax.checkpoint import load_checkpoint, manager
+
+    config, params, _ = tiny
+    root = save_checkpoint(tmp_path / "run", 3, params, config).parent
+    with caplog.at_level(logging.INFO):
+        Predictor.from_checkpoint(tmp_path / "run")
+        load_checkpoint(tmp_path / "run")
+        with manager(root, read_only=True) as mngr:  # what the converter opens
+            assert mngr.latest_step() == 3
+        logging.getLogger("absl").warning("another warning")
+    messages = [r.getMessage() for r in caplog.records]
+    assert not [m for m in messages if "read only" in m], messages
+    assert "another warning" in messages
+
+
 # --------------------------------------------------------------------------- errors
 
 

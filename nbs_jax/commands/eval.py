@@ -1,15 +1,18 @@
 """`nbs eval`: benchmark a checkpoint, or disparity files of any method, on a dataset.
 
   nbs eval --checkpoint DIR --data KIND:PATH [--mode stereo|mono] [--resolution HxW]
-           [--resize-mode resize|pad] [--out FILE.json] [--skip-bad]
+           [--resize-mode resize|pad] [--lr-check] [--out FILE.json] [--skip-bad]
   nbs eval --predictions DIR --data KIND:PATH [--mode stereo|mono] [--out FILE.json]
 
 With --checkpoint each pair is resized (or padded) to the model's resolution,
 and the disparity is mapped back to the original size (scaled by W_orig /
 W_model) before it is compared with the original ground truth. With
 --predictions the files are matched to scenes by name (see
-`nbs_jax.evaluate.PredictionFolder`). --out also writes FILE.jsonl, one record
-per scene as it is scored; --resume continues from it.
+`nbs_jax.evaluate.PredictionFolder`). --lr-check adds the left-right
+consistency confidence (`nbs_jax.inference.confidence`) and scores it by its
+sparsification AUC, beside the oracle's and a random ranking's. --out also
+writes FILE.jsonl, one record per scene as it is scored; --resume continues
+from it.
 """
 
 from __future__ import annotations
@@ -52,6 +55,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("resize", "pad"),
         default="resize",
         help="how a pair reaches the model resolution (--checkpoint only)",
+    )
+    parser.add_argument(
+        "--lr-check",
+        action="store_true",
+        help="also run the mirrored, swapped pair and report the sparsification AUC of the "
+        "error ranked by the left-right confidence (--checkpoint only)",
     )
     parser.add_argument("--out", metavar="FILE.json", help="write the results as JSON")
     parser.add_argument(
@@ -97,12 +106,16 @@ def _checkpoint_predictor(args: argparse.Namespace):
 
     resolution = None if args.resolution is None else parse_resolution(args.resolution)
     predictor = Predictor.from_checkpoint(
-        args.checkpoint, resolution=resolution, resize_mode=args.resize_mode
-    )
+        args.checkpoint, resolution=resolution, resize_mode=args.resize_mode,
+        lr_check=args.lr_check,
+    )  # fmt: skip
     mono = args.mode == "mono"
 
     def predict(sample):
-        return predictor(sample["left"], sample["right"], mono=mono).disparity
+        result = predictor(sample["left"], sample["right"], mono=mono)
+        if args.lr_check:
+            return {"disparity": result.disparity, "confidence": result.confidence}
+        return result.disparity
 
     return predict
 
@@ -116,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--limit must be positive, got {args.limit}")
     if args.predictions is not None and (args.resolution or args.resize_mode != "resize"):
         raise InputError("--resolution/--resize-mode apply to --checkpoint, not --predictions")
+    if args.lr_check and (args.predictions is not None or args.mode == "mono"):
+        raise InputError("--lr-check runs the model on both views: --checkpoint, stereo mode")
     source = _open_source(args.data)
     if args.checkpoint is not None:
         predict_fn = _checkpoint_predictor(args)
@@ -130,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
         dataset=args.data.split(":", 1)[0],
         name=args.data,
         predictor=(
-            f"checkpoint:{args.checkpoint}"
+            f"checkpoint:{args.checkpoint}{'+lr-check' if args.lr_check else ''}"
             if args.checkpoint
             else f"predictions:{args.predictions}"
         ),

@@ -11,6 +11,9 @@ file name in two folders. Each pair writes, under OUT,
     <name>.pfm            float32 disparity (pixels, left view)
     <name>_disp16.png     uint16 disparity * 256, 0 = invalid (KITTI's format)
     <name>_color.png      turbo colour view
+    <name>_conf.npy       float32 confidence in [0, 1]                  with --lr-check
+    <name>_conf.png       the confidence as 8-bit gray (255 = 1)        with --lr-check
+    <name>_occ.png        occlusion mask (255 = occluded or outside)    with --lr-check
     <name>_depth.npy      depth in metres (inf = invalid)         with calibration
     <name>.ply            coloured point cloud (metres)           with calibration
 
@@ -36,12 +39,16 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path, PurePath
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
 from nbs_jax.config import parse_resolution
 from nbs_jax.errors import InputError
+
+if TYPE_CHECKING:  # the command imports jax only when it runs
+    from nbs_jax.inference.confidence import LRCheck
 
 CalibLike = str | Path | dict | None
 
@@ -149,8 +156,11 @@ def find_pairs(left: str, right: str | None = None) -> list[PairFiles]:
     """Pairs from two files, two folders/globs, or one folder/glob holding both views."""
     _check_exists(*(s for s in (left, right) if s is not None))
     if right is not None and Path(left).is_file() and Path(right).is_file():
+        # Two files: outputs are named after the left image (scene_L.png -> scene),
+        # never after its folder; a bare marker (l.png, im0.png) is the name itself.
         path = Path(left)
-        return _named({split_side(PurePath(path.name))[1]: (path, Path(right))}, path.parent)
+        name = pair_name(split_side(PurePath(path.name))[1], fallback=path.stem)
+        return [PairFiles(name, path, Path(right))]
     if right is not None:
         if Path(left).is_file() or Path(right).is_file():
             raise InputError(f"give two files or two folders/globs, not a mix: {left}, {right}")
@@ -230,6 +240,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--attention", choices=("xla", "blocked", "cudnn"))
     parser.add_argument("--batch", type=int, default=1, help="pairs per compiled batch")
     parser.add_argument("--mono", action="store_true", help="zero the right image (monocular)")
+    lr = parser.add_argument_group(
+        "left-right check (a second pass on the mirrored, swapped pair, in the same batch)"
+    )
+    lr.add_argument(
+        "--lr-check",
+        action="store_true",
+        help="write <name>_conf.npy/.png (exp(-|d_L(x) - d_R(x - d_L(x))| / tau)) and "
+        "<name>_occ.png (disagreement > threshold)",
+    )
+    lr.add_argument("--lr-tau", type=float, help="confidence scale tau in pixels (default 1)")
+    lr.add_argument(
+        "--occ-threshold",
+        type=float,
+        help="disagreement in pixels above which a pixel is occluded (default 1)",
+    )
     calib = parser.add_argument_group("calibration (adds depth and point clouds)")
     calib.add_argument(
         "--calib",
@@ -267,7 +292,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-
 def _calibration(args: argparse.Namespace) -> Callable[[PairFiles], CalibLike]:
     """The calibration of each pair, checked (and a shared file read) up front."""
     from nbs_jax.inference.predictor import load_calib
@@ -297,6 +321,11 @@ def _write(out: Path, pair: PairFiles, prediction, args: argparse.Namespace) -> 
     io.write_pfm(out / f"{pair.name}.pfm", np.where(valid, disparity, np.inf))
     _write_disp16(out / f"{pair.name}_disp16.png", disparity, valid, args)
     io.write_image(out / f"{pair.name}_color.png", prediction.colored)
+    if prediction.confidence is not None:
+        np.save(out / f"{pair.name}_conf.npy", prediction.confidence)
+        conf8 = np.round(prediction.confidence * 255).astype(np.uint8)
+        io.write_image(out / f"{pair.name}_conf.png", conf8)
+        io.write_image(out / f"{pair.name}_occ.png", prediction.occlusion.astype(np.uint8) * 255)
     if prediction.depth is None:
         return
     np.save(out / f"{pair.name}_depth.npy", prediction.depth)
@@ -368,10 +397,30 @@ def _write_unrectified(out: Path, pair: PairFiles, result, args: argparse.Namesp
     (out / f"rectification_{w}x{h}.json").write_text(json.dumps(result.rig.to_dict(), indent=1))
 
 
+def lr_check_from(args: argparse.Namespace) -> LRCheck | None:
+    """The `LRCheck` of --lr-check/--lr-tau/--occ-threshold, or None."""
+    tuning = [f for f, v in (("--lr-tau", args.lr_tau), ("--occ-threshold", args.occ_threshold))
+              if v is not None]  # fmt: skip
+    if not args.lr_check:
+        if tuning:
+            raise InputError(f"{' and '.join(tuning)} need --lr-check")
+        return None
+    if args.mono:
+        raise InputError("--lr-check compares the two views; --mono has only one")
+    from nbs_jax.inference.confidence import LRCheck
+
+    defaults = LRCheck()
+    return LRCheck(
+        tau=defaults.tau if args.lr_tau is None else args.lr_tau,
+        threshold=defaults.threshold if args.occ_threshold is None else args.occ_threshold,
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     from nbs_jax.config import load_config
     from nbs_jax.inference import Predictor
 
+    lr_check = lr_check_from(args)
     if args.mono and args.right is None:
         pairs = find_singles(args.left)
     else:
@@ -392,6 +441,7 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch,
         resize_mode=args.resize_mode,
         config=load_config(args.config) if args.config else None,
+        lr_check=lr_check or False,
     )
     start = time.perf_counter()
     if stereo is not None:

@@ -17,6 +17,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import export as jax_export
 
 from nbs_jax.config import ConfigDict, config_to_dict, model_only_config, parse_resolution
@@ -79,6 +80,26 @@ def export_checkpoint(
     from nbs_jax.checkpoint import load_checkpoint
 
     config, params = load_checkpoint(checkpoint)
+    return write_export(
+        config, params, output, batch=batch, resolution=resolution, dtype=dtype,
+        attention=attention, weights=weights, platforms=platforms, checkpoint=checkpoint,
+    )  # fmt: skip
+
+
+def write_export(
+    config: ConfigDict,
+    params: Any,
+    output: str | Path,
+    *,
+    batch: int = 1,
+    resolution: str | tuple[int, int] | None = None,
+    dtype: str | None = None,
+    attention: str | None = None,
+    weights: str = "embedded",
+    platforms: Sequence[str] = DEFAULT_PLATFORMS,
+    checkpoint: str | Path | None = None,
+) -> list[Path]:
+    """`export_forward` written as a bundle at `output`; returns the files written."""
     h, w = parse_resolution(resolution) if resolution is not None else tuple(config.resolution)
     exported = export_forward(
         config,
@@ -97,10 +118,24 @@ def export_checkpoint(
         "dtype": dtype or config.model.dtype,
         "attention": attention or config.model.attention,
         "platforms": list(exported.platforms),
-        "checkpoint": str(Path(checkpoint).resolve()),
+        "checkpoint": None if checkpoint is None else str(Path(checkpoint).resolve()),
         "config": config_to_dict(model_only_config(config)),
         "jax_version": jax.__version__,
         "inputs": "left, right: float32 (batch, height, width, 3) RGB in [0, 1]",
         "output": "disparity: float32 (batch, height, width), pixels of the left view",
     }
     return bundle.write_bundle(output, exported, meta, params if weights == "separate" else None)
+
+
+def verify_bundle(
+    path: str | Path, config: ConfigDict, params: Any, *, pairs: int = 2, seed: int = 0
+) -> float:
+    """Max abs difference (pixels) between the bundle at `path`, run on this
+    machine, and the live forward pass (same dtype and attention), on random pairs."""
+    model = bundle.ExportedStereo(path)
+    h, w = model.resolution
+    rng = np.random.default_rng(seed)
+    left, right = rng.uniform(0, 1, (2, pairs, h, w, 3)).astype(np.float32)
+    forward = model_forward(config, dtype=model.meta["dtype"], attention=model.meta["attention"])
+    expected = np.asarray(jax.jit(forward)(params, left, right))
+    return float(np.abs(model(left, right).astype(np.float64) - expected).max())

@@ -28,6 +28,7 @@ import numpy as np
 from nbs_jax.config import ConfigDict, parse_resolution
 from nbs_jax.data import io, sizing
 from nbs_jax.errors import ConfigError, InputError
+from nbs_jax.inference.confidence import LRCheck, lr_consistency, mirrored_pass
 from nbs_jax.metrics import disparity_to_depth
 
 ApplyFn = Callable[[Any, jax.Array, jax.Array], jax.Array]
@@ -48,6 +49,10 @@ class Prediction:
     colored: np.ndarray  # (H, W, 3) uint8 RGB, turbo over the robust disparity range
     depth: np.ndarray | None = None  # (H, W) float32 in the baseline's unit, inf where invalid
     calib: dict[str, float] | None = None
+    # With lr_check (see nbs_jax.inference.confidence), at the same size:
+    disparity_right: np.ndarray | None = None  # (H, W) float32, pixels of the right view
+    confidence: np.ndarray | None = None  # (H, W) float32 in [0, 1] from left-right agreement
+    occlusion: np.ndarray | None = None  # (H, W) bool: left-right disagreement > threshold
 
 
 # --------------------------------------------------------------------------- model
@@ -194,6 +199,7 @@ class Predictor:
         batch_size: int = 1,
         resize_mode: str = "resize",
         config: ConfigDict | None = None,
+        lr_check: bool | LRCheck = False,
     ):
         if resize_mode not in RESIZE_MODES:
             raise ConfigError(f"resize_mode must be one of {RESIZE_MODES}, got {resize_mode!r}")
@@ -207,7 +213,10 @@ class Predictor:
         # A signed model's negative disparities are predictions, not holes.
         self.signed = config is not None and config.model.decoder.get("output") == "signed"
         self.params = jax.device_put(params)
-        self._jitted = jax.jit(apply_fn)
+        # With the left-right check every call also runs the mirrored, swapped
+        # pair, in the same batch (see confidence.mirrored_pass).
+        self.lr_check = LRCheck() if lr_check is True else (lr_check or None)
+        self._jitted = jax.jit(mirrored_pass(apply_fn) if self.lr_check else apply_fn)
         self._compiled: dict[tuple[int, ...], Any] = {}
 
     @classmethod
@@ -220,12 +229,15 @@ class Predictor:
         batch_size: int = 1,
         resize_mode: str = "resize",
         config: ConfigDict | None = None,
+        lr_check: bool | LRCheck = False,
     ) -> Predictor:
         """A predictor for a checkpoint (workdir, checkpoint root or step directory).
 
         `resolution` defaults to the config's native one; `dtype` ("fp32", "bf16",
         "fp16") and `attention` ("xla", "blocked", "cudnn") to the config's.
-        A given `config` must match the checkpoint's parameters.
+        A given `config` must match the checkpoint's parameters. `lr_check`
+        (True or an `LRCheck`) adds the right view's disparity, a confidence
+        and an occlusion mask to every prediction.
         """
         from nbs_jax.checkpoint import load_checkpoint
 
@@ -240,6 +252,7 @@ class Predictor:
             batch_size=batch_size,
             resize_mode=resize_mode,
             config=config,
+            lr_check=lr_check,
         )
 
     # ------------------------------------------------------------------ compiled forward
@@ -251,9 +264,10 @@ class Predictor:
             self._compiled[shape] = self._jitted.lower(self.params, spec, spec).compile()
         return self._compiled[shape]
 
-    def forward(self, left: np.ndarray, right: np.ndarray) -> jax.Array:
+    def forward(self, left: np.ndarray, right: np.ndarray) -> Any:
         """(N <= batch_size, h, w, 3) native-size pairs -> (batch_size, h, w) disparity
-        on device, dispatched asynchronously; rows past N are padding."""
+        on device, dispatched asynchronously; rows past N are padding. With the
+        left-right check, a (left view, right view) pair of such arrays."""
         pad = self.batch_size - len(left)
         widths = [(0, pad)] + [(0, 0)] * 3
         left, right = np.pad(left, widths), np.pad(right, widths)
@@ -281,7 +295,9 @@ class Predictor:
         plan = sizing.fit_to(left.shape, self.resolution, self.resize_mode)
         return _Pair(sizing.apply(plan, left), sizing.apply(plan, right), plan, calib)
 
-    def _finish(self, native_disparity: np.ndarray, pair: _Pair) -> Prediction:
+    def _finish(
+        self, native_disparity: np.ndarray, pair: _Pair, native_right: np.ndarray | None = None
+    ) -> Prediction:
         disparity = sizing.undo_disparity(pair.plan, native_disparity)
         valid = np.isfinite(disparity) & ((disparity > 0) | self.signed)
         depth = None
@@ -289,7 +305,14 @@ class Predictor:
             c = pair.calib
             depth = disparity_to_depth(disparity, c["fx"], c["baseline"], c.get("doffs", 0.0))
             depth = np.where(valid, depth, np.inf).astype(np.float32)
-        return Prediction(disparity, valid, colorize(disparity, valid), depth, pair.calib)
+        prediction = Prediction(disparity, valid, colorize(disparity, valid), depth, pair.calib)
+        if native_right is not None:
+            # At the original size, so that tau and the threshold are in its pixels.
+            prediction.disparity_right = sizing.undo_disparity(pair.plan, native_right)
+            prediction.confidence, prediction.occlusion = lr_consistency(
+                disparity, prediction.disparity_right, self.lr_check
+            )
+        return prediction
 
     # ------------------------------------------------------------------ public
 
@@ -333,7 +356,9 @@ class Predictor:
         asynchronously), and batch k is yielded only after k + 1 is dispatched,
         so whatever the caller does with a result overlaps the device's work.
         """
-        pending: tuple[list[_Pair], jax.Array] | None = None
+        if mono and self.lr_check:
+            raise InputError("the left-right check compares two views; mono=True has one")
+        pending: tuple[list[_Pair], Any] | None = None
         for index, chunk in enumerate(_batched(pairs, self.batch_size)):
             prepared = [
                 self._prepare(left, right, load_calib(calib), index * self.batch_size + i, mono)
@@ -348,6 +373,10 @@ class Predictor:
         if pending is not None:
             yield from self._collect(*pending)
 
-    def _collect(self, chunk: list[_Pair], out: jax.Array) -> list[Prediction]:
-        disparity = np.asarray(out)  # waits for the device
-        return [self._finish(disparity[i], pair) for i, pair in enumerate(chunk)]
+    def _collect(self, chunk: list[_Pair], out: Any) -> list[Prediction]:
+        out = jax.device_get(out)  # waits for the device
+        left, right = out if self.lr_check else (out, None)
+        return [
+            self._finish(left[i], pair, None if right is None else right[i])
+            for i, pair in enumerate(chunk)
+        ]
