@@ -109,6 +109,7 @@ def child_forward(args: argparse.Namespace) -> dict:
     compile_s = time.perf_counter() - t
     release_free_memory()  # what initialisation and compilation freed
     forward(params, left, right).block_until_ready()
+    process_peak_gb = status_kib("VmHWM") / 2**20  # before the reset: init and compile
     # The forward's own peak: weights and inputs resident, compilation excluded.
     reset_peak_rss()
     forward(params, left, right).block_until_ready()
@@ -143,7 +144,7 @@ def child_forward(args: argparse.Namespace) -> dict:
         "matmul_flops_per_s": mm,
         "efficiency": achieved / mm,
         "forward_peak_rss_gb": forward_peak_gb,
-        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+        "peak_rss_gb": max(process_peak_gb, status_kib("VmHWM") / 2**20),
     }
 
 
@@ -496,6 +497,7 @@ def child_memory(args: argparse.Namespace) -> dict:
     rss_trimmed_gb = status_kib("VmRSS") / 2**20
     compiled(params, left, right).block_until_ready()
     rss_idle_gb = status_kib("VmRSS") / 2**20
+    process_peak_gb = status_kib("VmHWM") / 2**20  # before the reset: init and compile
     reset_peak_rss()
     compiled(params, left, right).block_until_ready()
     forward_peak_gb = status_kib("VmHWM") / 2**20
@@ -519,7 +521,7 @@ def child_memory(args: argparse.Namespace) -> dict:
         "rss_after_release_gb": rss_trimmed_gb,
         "rss_after_first_forward_gb": rss_idle_gb,
         "forward_peak_rss_gb": forward_peak_gb,
-        "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+        "peak_rss_gb": max(process_peak_gb, forward_peak_gb),
         "largest_buffers": report.splitlines()[:16],
     }
 
