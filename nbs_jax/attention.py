@@ -9,8 +9,8 @@ shape. They agree numerically, forward and backward (tests/test_attention.py):
   body once).
 - "rows": a loop over (batch * head, query block) tiles, each with its full row
   of keys and the same arithmetic as "xla". Exact, and no (Nq, Nk) buffer is
-  ever allocated; the faster CPU formulation at NBS-L's sizes
-  (`benchmarks/model_cost.py --breakdown`).
+  ever allocated; meant for CPU (`benchmarks/model_cost.py --breakdown` times
+  every implementation on NBS-L's local and global shapes).
 - "blocked": online softmax over key blocks inside a map over query blocks,
   in pure JAX. Peak memory is O(Nq_block * Nk_block) per head instead of
   O(Nq * Nk); the key step is rematerialised so that its backward pass does
