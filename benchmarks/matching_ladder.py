@@ -47,7 +47,10 @@ from nbs_jax.train.loop import train
 
 H, W = 64, 128
 EVAL_SEED = 1_000_003
-COMMON = f"h={H},w={W},photometric=0"
+# Training specs give no size: the pipeline renders them with the crop's margin
+# (nbs_jax.data.pipeline.open_train_source), so crops keep the native scale of
+# the held-out pairs, which are rendered at exactly H x W.
+COMMON = "photometric=0"
 DATA = {
     "D0": f"layout=plane,texture=dots,min_disp=8,max_disp=24,disp_step=8,{COMMON}",
     "D1": f"layout=plane,texture=dots,min_disp=1,max_disp=16,{COMMON}",
@@ -167,7 +170,7 @@ def rung_config(rung: str, steps: int, extra: list[str]) -> ConfigDict:
             config.data.train = tuple(
                 (f"synthetic:100000@seed=0,{DATA[p]}", 1.0 / len(parts)) for p in parts
             )
-            config.eval.data = f"synthetic:64@seed={EVAL_SEED},{DATA[parts[0]]}"
+            config.eval.data = f"synthetic:64@seed={EVAL_SEED},h={H},w={W},{DATA[parts[0]]}"
     return config
 
 
@@ -261,8 +264,9 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=64, help="held-out pairs per rung")
     parser.add_argument("--set", action="append", default=[], help="extra override, every rung")
     parser.add_argument("--json", default="", help="append each rung's result to this JSONL")
-    parser.add_argument("--table", nargs="*", default=None,
-                        help="only print the table of rungs recorded in these JSONL files")  # fmt: skip
+    parser.add_argument(
+        "--table", nargs="*", default=None, help="only print the rungs recorded in these JSONL"
+    )
     args = parser.parse_args()
     if args.table is not None:
         rows = [json.loads(line) for f in args.table for line in open(f) if line.strip()]

@@ -27,37 +27,50 @@ value below is our choice for learning fast on a CPU, not the paper's:
   the training mean is 4.9 px).
 - Disparities in [1, 16] px (`max_disp=16`), i.e. up to two patches. No
   disparity curriculum (`data.curriculum`): starting at 4 px did not speed up
-  learning in our runs, and a growing cap makes the training loss rise while
-  the model improves.
-- Muon-AdamW at peak LR 3e-3 (20x the paper's: small model, small batch) with
-  a short warmup, cosine to 10% of peak, no weight decay (the run is too short
-  to overfit).
+  learning in earlier runs, and a growing cap makes the training loss rise
+  while the model improves.
+- Muon-AdamW at peak LR 1.5e-3 (10x the paper's: small model, small batch)
+  with a short warmup, cosine to 10% of peak, no weight decay (the run is too
+  short to overfit). 3e-3 reached 1.69 px where 1.5e-3 reached 1.60 (below).
 - Augmentation as in the paper, except the right-image eraser boxes, scaled
   down to the small images (the paper's 50-100 px would cover them).
 
-What it reaches, and what limits it (measured; see the README): after 15
-minutes the held-out EPE is 0.93 x the constant baseline's, far from the
-0.5 x target. The model learns monocular cues, not yet cross-view matching.
-At init, perturbing one right-view patch changes the left tokens after the
-first global block by ~9e-5 whether or not they sit at that patch's position
-(perturbing a left patch changes its own token by 0.76). The attention is
-uniform over the 258 tokens and DINOv2's 0.02-std value and output
-projections are small, so the signal that would teach routing is tiny. In
-scratch runs, copying the right image's brightness into the output at the
-same position was not learned in 150 steps, while copying the left image's
-brightness was (EPE 0.6 after 60 steps). Scaling the blocks' attention
-kernels by 4 made the right-copy task learnable (EPE 2.6 -> 1.9 in 150
-steps), but not stereo matching within 400 steps. Also tried, for 300-600
-steps each, without a gain over the constant-like plateau:
-- a sin-cos PE init, tied or view-reflected q/k inits;
-- an all-global schedule;
-- a 4-px disparity curriculum;
-- batch 32;
-- peak LRs 2e-3 to 6e-3.
+From-scratch options (all off in the paper's configs, which start from
+DINOv2; `benchmarks/matching_ladder.py` measures them on graded data):
+
+- `model.init.mimetic_qk=1.0`, `mimetic_vo=0.5`: attention starts as a
+  softmax over token similarity, with a value path strong enough that what a
+  left token reads from the right view reaches its residual stream.
+- `model.init.pos_embed_std=1.0`, `view_embed_std=1.0`: at DINOv2's 0.02 the
+  positional grid and the view embedding are 1.5 % of the patch embedding's
+  output, so attention sees neither where a token is nor which view it is in.
+- `model.rope`: 2D axial RoPE, so a joint layer's logits see the offset
+  between a left token and a right one.
+- `loss.attention_aux` (weight 1, decayed to 0 over the first 300 steps): a
+  training aid that teaches one head per global block to attend from each
+  left token to its ground-truth right token. It routes within ~200 steps
+  (cross-entropy 5.0 -> 0.95); in run a the disparity loss only started to
+  fall once the aid had decayed, so a short decay leaves more of the budget
+  for learning to read the match out.
+- None of them alone learns to match in 300 ladder steps on random-dot
+  stereograms (D2): base 0.85 x the constant predictor's EPE, rope+mimetic
+  0.85, aux 0.86, aux+pos 0.85; all four together 0.55.
+
+What each change did to the demo (1800 steps, held-out EPE over all pixels;
+constant 2.70 px, StereoSGBM 1.07 px):
+
+- options off, LR 3e-3 (the previous demo): 2.51, flat from step 600 on;
+- the four options, aux decay over 900 steps, LR 3e-3: 1.69 (run a);
+- aux decay over 300 steps, LR 1.5e-3: 1.60 (run c);
+- the same with crops at the renderer's native scale: the pipeline used to
+  render at exactly 64x128 and upscale every sample by >= 1/16 to make room
+  for its crop, so training never saw the held-out pairs' scale; the
+  README gives this run's figure.
 
 The `demo` section is read by `nbs_jax.demo` only: `minutes` is the budget the
 step count above was sized for (on 2 CPU cores). `--minutes M` rescales every
-length (steps, warmup, curriculum, checkpoint and eval intervals) by M / 15.
+length (steps, warmup, curriculum, attention-aux decay, checkpoint and eval
+intervals) by M / 15.
 """
 
 from nbs_jax.config import ConfigDict, base_config
@@ -82,8 +95,16 @@ def get_config() -> ConfigDict:
     c.model.decoder.features = 16
     c.model.decoder.out_channels = (32, 64, 96, 128)
     c.model.decoder.layers = (1, 3, 4, 5)
+    # From-scratch options (benchmarks/matching_ladder.py; see the docstring).
+    c.model.rope = True
+    c.model.init.pos_embed_std = 1.0
+    c.model.init.view_embed_std = 1.0
+    c.model.init.mimetic_qk = 1.0
+    c.model.init.mimetic_vo = 0.5
+    c.loss.attention_aux.weight = 1.0
+    c.loss.attention_aux.decay_steps = 300
 
-    c.optim.peak_lr = 3e-3
+    c.optim.peak_lr = 1.5e-3
     c.optim.warmup_steps = 50
     c.optim.total_steps = 1800
     c.optim.end_lr_ratio = 0.1

@@ -51,9 +51,10 @@ PRESENTATION_KEYS = ("train.progress_bar ",)
 def plan(config: ConfigDict, minutes: float) -> ConfigDict:
     """The config's run rescaled from its `demo.minutes` budget to `minutes`.
 
-    Every length (steps, warmup, curriculum, checkpoint interval, eval
-    interval) scales with the budget, so that `--minutes 60` is the same
-    recipe, four times longer. The config's own budget returns it unchanged.
+    Every length (steps, warmup, curriculum, attention-aux decay, checkpoint
+    interval, eval interval) scales with the budget, so that `--minutes 60` is
+    the same recipe, four times longer. The config's own budget returns it
+    unchanged.
     """
     if not minutes > 0:
         raise ConfigError(f"--minutes must be positive, got {minutes}")
@@ -68,6 +69,7 @@ def plan(config: ConfigDict, minutes: float) -> ConfigDict:
     out.optim.total_steps = steps
     out.optim.warmup_steps = min(scaled(config.optim.warmup_steps, 1), steps - 1)
     out.data.curriculum.steps = scaled(config.data.curriculum.steps, 1)
+    out.loss.attention_aux.decay_steps = scaled(config.loss.attention_aux.decay_steps, 1)
     out.checkpoint.every = scaled(config.checkpoint.every, 1)
     out.eval.every = scaled(config.eval.every, 1)
     out.demo.minutes = float(minutes)

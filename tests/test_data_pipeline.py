@@ -228,3 +228,24 @@ def test_mixture_presets_name_known_kinds():
     assert [split_spec(s)[0] for s, _ in mixtures.stage3()] == ["fsd", "eth3d", "middlebury"]
     standin = pipeline.open_train_source(mixtures.INTERNAL_STANDIN, (546, 966))
     assert (standin.height, standin.width) == (720, 1280)
+
+
+def test_synthetic_training_renders_with_the_crop_margin():
+    # Room for the crop at scale 1: without it every sample would be upscaled.
+    src = pipeline.open_train_source("synthetic:5@seed=1", (24, 40), margin=8)
+    assert (src.height, src.width) == (32, 48)
+    assert pipeline.open_train_source("synthetic:5@h=30,w=50", (24, 40), margin=8).width == 50
+
+
+def test_plain_crops_keep_the_native_scale():
+    # Augmentation off: crops of the source, no resampling, so a constant
+    # integer shift stays exact (the matching ladder's D0).
+    config = tiny_config(
+        train=(("synthetic:50@seed=3,layout=plane,texture=dots,min_disp=8,max_disp=24,"
+                "disp_step=8,photometric=0", 1.0),),  # fmt: skip
+    )
+    with config.unlocked():
+        config.data.augment.enabled = False
+    batch = next(pipeline.build_train_iterator(config))
+    for d in batch["disparity"]:
+        assert float(np.median(d)) in (8.0, 16.0, 24.0)

@@ -20,6 +20,8 @@ def test_plan_scales_every_length_with_the_budget():
     four = demo.plan(config, 4 * config.demo.minutes)
     assert four.train.steps == four.optim.total_steps == 4 * config.train.steps
     assert four.data.curriculum.steps == 4 * config.data.curriculum.steps
+    aux = config.loss.attention_aux.decay_steps
+    assert four.loss.attention_aux.decay_steps == 4 * aux
     assert 0 < four.optim.warmup_steps < four.train.steps
     with pytest.raises(ConfigError, match="--minutes"):
         demo.plan(config, 0)
@@ -64,8 +66,8 @@ def test_demo_config_refuses_to_resume_a_different_run(tmp_path):
 
 @pytest.mark.slow
 def test_demo_trains_evaluates_and_leaves_a_usable_checkpoint(tmp_path):
-    """A 2-minute budget: the loss falls, results.json has the three rows, the
-    workdir loads in the Predictor."""
+    """A 2-minute budget: the loss falls, the model beats the constant predictor,
+    results.json has the three rows, the workdir loads in the Predictor."""
     from nbs_jax.inference import Predictor
 
     # A record every 5 steps: the means over the first and last 50 steps are
@@ -81,6 +83,10 @@ def test_demo_trains_evaluates_and_leaves_a_usable_checkpoint(tmp_path):
     assert np.mean(losses[-10:]) < np.mean(losses[:10])
 
     results = json.loads((tmp_path / "results.json").read_text())
+    # Even 2 minutes (240 steps) of matching beat the constant predictor on
+    # held-out pairs (15 minutes: see the README).
+    model, constant = (results[row]["all"]["epe"] for row in ("model", "constant"))
+    assert model < 0.95 * constant, (model, constant)
     for row in demo.ROWS:
         for region in demo.REGIONS:
             for key in ("epe", "bad1", "bad2", "bad4"):

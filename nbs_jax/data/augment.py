@@ -259,6 +259,13 @@ def _flip_views(sample: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def crop_margin(p: AugmentParams) -> int:
+    """Pixels a source needs beyond the crop, per axis, for `spatial` to crop it
+    at scale 1 (room for the right view's vertical jitter); a smaller source
+    is upscaled."""
+    return 2 * p.yjitter + 4
+
+
 def spatial(
     rng: np.random.Generator,
     sample: Mapping[str, Any],
@@ -269,7 +276,7 @@ def spatial(
     just enough when the source is smaller than the crop."""
     ch, cw = crop_hw
     h, w = sample["left"].shape[:2]
-    margin = 2 * p.yjitter + 4
+    margin = crop_margin(p)
     min_scale = max((ch + margin) / h, (cw + margin) / w)
     if rng.random() < p.spatial_prob:
         scale = 2 ** rng.uniform(*p.scale)

@@ -44,7 +44,7 @@ import cv2
 import grain
 import numpy as np
 
-from nbs_jax.data.augment import AugmentParams, augment
+from nbs_jax.data.augment import AugmentParams, augment, crop_margin
 from nbs_jax.data.registry import open_source, split_spec
 from nbs_jax.data.skip import SkipBad
 from nbs_jax.data.synthetic import SyntheticStereo
@@ -89,13 +89,19 @@ def parse_mixture(value: Any) -> tuple[tuple[str, float], ...]:
     return tuple(out)
 
 
-def open_train_source(spec: str, resolution: tuple[int, int]):
-    """Opens a training source; a synthetic spec without h/w renders at `resolution`."""
+def open_train_source(spec: str, resolution: tuple[int, int], margin: int = 0):
+    """Opens a training source; a synthetic spec without h/w renders at
+    `resolution` plus `margin` pixels per axis. With the augmenter's
+    `crop_margin`, the crop can then be taken at scale 1: a source of exactly
+    the crop's size would be upscaled in every sample (by 1/16 at 64x128),
+    so training would never see the renderer's native scale that a held-out
+    set at `resolution` has."""
     kind, rest = split_spec(spec)
     if kind == "synthetic":
         _, _, options = rest.partition("@")
         keys = {item.split("=")[0].strip() for item in options.split(",") if item.strip()}
-        extra = [f"{k}={v}" for k, v in zip("hw", resolution, strict=True) if k not in keys]
+        size = (resolution[0] + margin, resolution[1] + margin)
+        extra = [f"{k}={v}" for k, v in zip("hw", size, strict=True) if k not in keys]
         if extra:
             rest = f"{rest}{',' if options else '@'}{','.join(extra)}"
         return SyntheticStereo.from_spec(rest)
@@ -273,8 +279,9 @@ def build_train_dataset(config, process_index: int = 0, process_count: int = 1):
     crop_hw = tuple(int(v) for v in config.resolution)
     local_batch = local_batch_size(int(config.train.batch_size), process_count)
     sources = []
+    margin = crop_margin(_params(config))
     for spec, _ in mixture:
-        source = open_train_source(spec, crop_hw)
+        source = open_train_source(spec, crop_hw, margin)
         if len(source) == 0:
             raise ConfigError(f"data.train: source '{spec}' is empty")
         sources.append(SkipBad(source) if d.skip_bad else source)
