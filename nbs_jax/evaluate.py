@@ -134,9 +134,11 @@ def score_sample(
     mode: str = "stereo",
     nonfinite: str = "error",
     confidence: np.ndarray | None = None,
+    signed: bool = False,
 ) -> dict[str, Any]:
     """Sums and metrics of one scene: `all`, `noc`, and `depth` (stereo) or `mono`;
-    with a `confidence` map, its sparsification on the `all` pixels."""
+    with a `confidence` map, its sparsification on the `all` pixels. `signed`
+    scores negative ground truth too (a `model.decoder.output="signed"` model)."""
     prediction = np.asarray(prediction)
     gt = sample["disparity"]
     if prediction.shape != gt.shape:
@@ -150,11 +152,11 @@ def score_sample(
             f"ground truth {gt.shape}"
         )
     sums: dict[str, Any] = metrics.stereo_sums(
-        prediction, gt, sample["valid"], sample.get("nocc"), nonfinite=nonfinite
+        prediction, gt, sample["valid"], sample.get("nocc"), nonfinite=nonfinite, signed=signed
     )
     record: dict[str, Any] = {}
     calib = sample.get("calib")
-    region = metrics.valid_gt(gt, sample["valid"])
+    region = metrics.valid_gt(gt, sample["valid"], signed=signed)
     if mode == "mono":
         if calib is None:
             raise DataError(
@@ -331,8 +333,10 @@ def evaluate(
     resume: bool = False,
     limit: int | None = None,
     progress: bool = True,
+    signed: bool = False,
 ) -> dict[str, Any]:
     """Scores `predict_fn` over `source` and returns the summary (see `summarize`).
+    `signed` scores negative ground truth too (see `score_sample`).
 
     Args:
       source: random-access dataset (`len`, `source[i]` -> sample dict).
@@ -370,7 +374,9 @@ def evaluate(
                 if index in log.done:
                     records.append(log.done[index])
                 else:
-                    record = _evaluate_one(source, index, predict_fn, mode, nonfinite, skip_bad)
+                    record = _evaluate_one(
+                        source, index, predict_fn, mode, nonfinite, skip_bad, signed
+                    )
                     log.add(record)
                     records.append(record)
                     bar.set_postfix_str(_postfix(records), refresh=False)
@@ -384,7 +390,13 @@ def evaluate(
 
 
 def _evaluate_one(
-    source: Any, index: int, predict_fn: PredictFn, mode: str, nonfinite: str, skip_bad: bool
+    source: Any,
+    index: int,
+    predict_fn: PredictFn,
+    mode: str,
+    nonfinite: str,
+    skip_bad: bool,
+    signed: bool = False,
 ) -> dict[str, Any]:
     scene = f"#{index}"
     try:
@@ -394,8 +406,9 @@ def _evaluate_one(
         if isinstance(prediction, Mapping):
             prediction, confidence = prediction["disparity"], prediction.get("confidence")
         scored = score_sample(
-            prediction, sample, mode=mode, nonfinite=nonfinite, confidence=confidence
-        )
+            prediction, sample, mode=mode, nonfinite=nonfinite, confidence=confidence,
+            signed=signed,
+        )  # fmt: skip
     except NbsError as e:
         if not skip_bad:
             raise

@@ -330,6 +330,8 @@ def test_checkpoint_mode_wires_the_predictor(dataset, tmp_path, monkeypatch):
             self.confidence = np.ones_like(disparity)
 
     class FakePredictor:
+        signed = False
+
         @classmethod
         def from_checkpoint(cls, path, resolution=None, resize_mode="resize", lr_check=False):
             calls["init"] = (path, resolution, resize_mode)
@@ -421,3 +423,16 @@ def test_checkpoint_mode_end_to_end(tmp_path, monkeypatch):
             _assert_block(result[block], metrics.metrics_from_sums(want[block]))
         assert result["all"]["pixels"] == 13 * 24
         assert ("mono" if mode == "mono" else "depth") in result
+
+
+def test_signed_scoring_counts_negative_ground_truth():
+    from nbs_jax.evaluate import score_sample
+
+    gt = np.array([[-2.0, 3.0], [-1.0, 4.0]], np.float32)
+    sample = {"disparity": gt, "valid": np.ones_like(gt, bool), "meta": {"scene": "s"}}
+    pred = gt + 1.0
+    positive = score_sample(pred, sample)
+    signed = score_sample(pred, sample, signed=True)
+    assert positive["sums"]["all"]["count"] == 2  # gt > 0 only: the paper's mask
+    assert signed["sums"]["all"]["count"] == 4
+    assert signed["metrics"]["all"]["epe"] == pytest.approx(1.0)

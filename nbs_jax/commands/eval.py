@@ -69,6 +69,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="skip (and count) scenes with missing/corrupt files instead of stopping",
     )
     parser.add_argument(
+        "--signed",
+        action="store_true",
+        help="score negative ground truth too (automatic for a checkpoint with "
+        "model.decoder.output=signed)",
+    )
+    parser.add_argument(
         "--nonfinite",
         choices=NONFINITE_MODES,
         default="error",
@@ -110,6 +116,7 @@ def _checkpoint_predictor(args: argparse.Namespace):
         lr_check=args.lr_check,
     )  # fmt: skip
     mono = args.mode == "mono"
+    args.signed = args.signed or predictor.signed
 
     def predict(sample):
         result = predictor(sample["left"], sample["right"], mono=mono)
@@ -154,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
         resume=args.resume,
         limit=args.limit,
         progress=not args.no_progress,
+        signed=args.signed,
     )
     if args.out:
         runner.write_json(args.out, result)
