@@ -189,10 +189,7 @@ def score(config: ConfigDict, params, samples: list[dict]) -> dict[str, float]:
     model = build_model(config)
     capture = not config.model.early_fusion
     if capture:
-        options = model.encoder.options.__class__(
-            **{**model.encoder.options.__dict__, "capture_qk": True}
-        )
-        model = model.clone(encoder=model.encoder.clone(options=options))
+        model = routing.capturing(model)
     prefix = 1 + model.encoder.num_registers
     patch = model.encoder.patch_size
 

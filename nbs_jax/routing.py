@@ -24,6 +24,7 @@ prefix + h * w tokens per view.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
@@ -118,6 +119,12 @@ def routing_mass(
     okf = ok[:, None].astype(jnp.float32)
     per_head = (mass * okf).sum((0, 2)) / jnp.maximum(okf.sum((0, 2)), 1)
     return per_head, jnp.asarray(1.0 / k.shape[1])
+
+
+def capturing(model: Any) -> Any:
+    """`model` (an NBS) with its global blocks sowing q and k; same parameters."""
+    options = dataclasses.replace(model.encoder.options, capture_qk=True)
+    return model.clone(encoder=model.encoder.clone(options=options))
 
 
 def captured_qk(intermediates: Mapping[str, Any]) -> dict[str, tuple[jax.Array, jax.Array]]:

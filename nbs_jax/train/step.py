@@ -14,7 +14,6 @@ A batch is a dict of arrays with a leading batch axis: `left`, `right`
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -75,9 +74,8 @@ def make_loss_fn(model: NBS, config: ConfigDict) -> Callable[..., tuple[jax.Arra
     aux = config.loss.attention_aux
     use_aux = float(aux.weight) > 0
     signed = model.decoder.output == "signed"  # supervise negative gt too
-    if use_aux:  # sow the global blocks' q and k; the parameters do not change
-        options = dataclasses.replace(model.encoder.options, capture_qk=True)
-        model = model.clone(encoder=model.encoder.clone(options=options))
+    if use_aux:
+        model = routing.capturing(model)
 
     def loss_fn(
         params: Any, batch: Batch, rng: jax.Array, step: jax.Array
