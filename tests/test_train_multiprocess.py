@@ -7,6 +7,12 @@ across processes, FSDP inside each); the one-process run lays the same
 pairs (the pipeline's stream is sharded per process and reassembled with
 `jax.make_array_from_process_local_data`), so the losses agree up to the
 order of floating-point sums.
+
+Process 1 starts compiling the train step 40 s after process 0 (a
+`sitecustomize` delays it), as on a loaded host. gloo waits a fixed 30 s for
+a collective's peers, so this run failed with "Gloo context initialization
+failed" before `distributed.in_step` made every process wait for the others'
+compilation.
 """
 
 import os
@@ -37,6 +43,22 @@ OVERRIDES = [
 ]
 
 
+DELAY_S = 40  # > gloo's fixed 30 s
+
+LATE_COMPILER = f"""
+import os
+if os.environ.get("NBS_PROCESS_ID") == "1":
+    import time
+    import nbs_jax.train.loop as loop
+
+    def late(*args, _make=loop.make_train_step, **kwargs):
+        time.sleep({DELAY_S})
+        return _make(*args, **kwargs)
+
+    loop.make_train_step = late
+"""
+
+
 def _train(workdir, *extra):
     return train_command(workdir, [*OVERRIDES, *extra])
 
@@ -45,6 +67,10 @@ def _train(workdir, *extra):
 def test_two_processes_match_one_process(tmp_path):
     multi, single = tmp_path / "multi", tmp_path / "single"
     launcher = [sys.executable, str(REPO / "launch" / "local_multiprocess.py")]
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(LATE_COMPILER)
+    path = os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])
     proc = subprocess.run(
         [
             *launcher,
@@ -59,6 +85,7 @@ def test_two_processes_match_one_process(tmp_path):
             "--",
             *_train(multi, "mesh.dcn_data=-1"),
         ],  # fmt: skip
+        env=dict(os.environ, PYTHONPATH=path),
         capture_output=True,
         text=True,
         timeout=1000,

@@ -1,4 +1,5 @@
-"""Joining a multi-process run: `jax.distributed.initialize`, and nothing else.
+"""Joining a multi-process run (`jax.distributed.initialize`), and starting
+new executables in step.
 
 JAX's own runtime does the work (coordination service, XLA collectives over
 ICI/NCCL/gloo). This module only decides whether to call it, and with what:
@@ -13,14 +14,26 @@ ICI/NCCL/gloo). This module only decides whether to call it, and with what:
 `mode="auto"` initialises when the environment says there are several
 processes (explicit values, `JAX_COORDINATOR_ADDRESS`, SLURM with more than
 one task, Open MPI with more than one rank); "on" always; "off" never.
+
+`compile_in_step` exists for CPU clusters: gloo builds a communicator the
+first time a collective runs and waits a fixed 30 s (hard-coded in XLA) for
+its peers. On a loaded host one process can finish compiling the train step
+more than 30 s after another, and the first one's collective then fails with
+"Gloo context initialization failed: GetKeyValue() timed out". Compiling
+ahead of time and meeting at a coordination-service barrier (which has no
+such limit) before the first run removes that race on every backend.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
+from collections.abc import Callable
+from typing import Any
 
 import jax
+from jax._src import distributed as jax_distributed
 
 from nbs_jax.errors import ConfigError
 
@@ -100,3 +113,40 @@ def initialize(args: DistributedArgs) -> bool:
         local_device_ids=list(args.local_device_ids) if args.local_device_ids else None,
     )
     return True
+
+
+BARRIER_TIMEOUT_S = 3600  # compilation of a ViT-L step on a slow host takes minutes
+_barrier_ids = itertools.count()
+
+
+def barrier(name: str, timeout_s: float = BARRIER_TIMEOUT_S) -> None:
+    """Waits until every process arrives; a no-op in a one-process run.
+
+    It uses the coordination service, not a collective, so it costs no
+    communicator and works before any executable has run.
+    """
+    client = jax_distributed.global_state.client
+    if jax.process_count() == 1 or client is None:
+        return
+    # Every process calls barriers in the same order, so the counter agrees.
+    client.wait_at_barrier(f"nbs:{name}:{next(_barrier_ids)}", int(timeout_s * 1000))
+
+
+def in_step(jitted: Any) -> Callable[..., Any]:
+    """`jitted`, except that in a multi-process run every new argument signature
+    is compiled ahead of time and first run only once all processes have
+    compiled it, so that their first collectives start together (see above).
+    Call it under the mesh the function was jitted for."""
+    executables: dict[Any, Any] = {}
+
+    def call(*args: Any) -> Any:
+        if jax.process_count() == 1:
+            return jitted(*args)
+        leaves, tree = jax.tree.flatten(args)
+        signature = tree, tuple((x.shape, x.dtype) for x in leaves)
+        if signature not in executables:
+            executables[signature] = jitted.lower(*args).compile()
+            barrier("compiled")
+        return executables[signature](*args)
+
+    return call

@@ -22,7 +22,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from nbs_jax.config import ConfigDict
 from nbs_jax.model import NBS, dummy_inputs
 from nbs_jax.optim import opt_state_logical_axes
-from nbs_jax.train import partitioning
+from nbs_jax.train import distributed, partitioning
 
 
 @flax.struct.dataclass
@@ -125,4 +125,4 @@ def create_train_state(
             params = merge(params, loaded)
         return TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), train_rng)
 
-    return jax.jit(init, out_shardings=shardings)(rng, loaded)
+    return distributed.in_step(jax.jit(init, out_shardings=shardings))(rng, loaded)

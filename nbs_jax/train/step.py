@@ -29,7 +29,7 @@ from nbs_jax.errors import ConfigError
 from nbs_jax.losses import total_loss, valid_mask
 from nbs_jax.metrics import batch_metrics_jax
 from nbs_jax.model import NBS
-from nbs_jax.train import partitioning
+from nbs_jax.train import distributed, partitioning
 from nbs_jax.train.state import TrainState
 
 Batch = Mapping[str, jax.Array]
@@ -199,9 +199,11 @@ def make_train_step(
         donate_argnums=0,
     )
 
+    started = distributed.in_step(jitted)
+
     def run(state: TrainState, batch: Batch) -> tuple[TrainState, Metrics]:
         with jax.set_mesh(mesh):
-            return jitted(state, {key: batch[key] for key in TRAIN_KEYS})
+            return started(state, {key: batch[key] for key in TRAIN_KEYS})
 
     run.jitted = jitted  # for cost analysis (benchmarks) and lowering in tests
     return run
@@ -236,8 +238,10 @@ def make_eval_step(
         out_shardings=NamedSharding(mesh, PartitionSpec()),
     )
 
+    started = distributed.in_step(jitted)
+
     def run(params, batch):
         with jax.set_mesh(mesh):
-            return jitted(params, batch)
+            return started(params, batch)
 
     return run
