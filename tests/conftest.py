@@ -15,3 +15,21 @@ os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "nbs_jax_test_cache")
 )
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory):
+    """A random-weight tiny checkpoint at EXPORT_NATIVE: (root, config, params)."""
+    from helpers import EXPORT_TINY, random_params
+
+    from nbs_jax.checkpoint import save_checkpoint
+    from nbs_jax.config import load_config
+
+    config = load_config("nbs_tiny", EXPORT_TINY)
+    params = random_params(config)
+    root = tmp_path_factory.mktemp("tiny_checkpoint")
+    save_checkpoint(root, 1, params, config)
+    return root, config, params

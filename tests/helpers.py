@@ -17,6 +17,11 @@ TINY_MODEL = [
 ]
 
 
+# The exported-model tests' native size, and a tiny model at it.
+EXPORT_NATIVE = (28, 42)
+EXPORT_TINY = [*TINY_MODEL, f"resolution={EXPORT_NATIVE}"]
+
+
 def train_command(workdir, overrides):
     """`nbs train` on the tiny CPU config in a subprocess, with `--set` overrides."""
     sets = [a for item in overrides for a in ("--set", item)]

@@ -10,33 +10,21 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from helpers import TINY_MODEL, random_params
+from helpers import EXPORT_NATIVE, random_params
 
-from nbs_jax.checkpoint import save_checkpoint
 from nbs_jax.cli import main
-from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError
 from nbs_jax.inference import exported as loader
 from nbs_jax.inference.export import export_forward
 from nbs_jax.inference.predictor import model_forward
 
-NATIVE = (28, 42)
-TINY = [*TINY_MODEL, f"resolution={NATIVE}"]
+NATIVE = EXPORT_NATIVE
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    config = load_config("nbs_tiny", TINY)
-    params = random_params(config)
-    root = tmp_path_factory.mktemp("run")
-    save_checkpoint(root, 1, params, config)
-    return root, config, params
-
-
-@pytest.fixture(scope="module")
-def bundles(checkpoint, tmp_path_factory):
-    """`nbs export` of the checkpoint, weights embedded and separate, batch 2."""
-    root = checkpoint[0]
+def bundles(tiny_checkpoint, tmp_path_factory):
+    """`nbs export` of the tiny_checkpoint, weights embedded and separate, batch 2."""
+    root = tiny_checkpoint[0]
     out = tmp_path_factory.mktemp("bundles")
     base = ["export", "--checkpoint", str(root), "--batch", "2"]
     assert main([*base, "-o", str(out / "embedded.jax")]) == 0
@@ -62,8 +50,8 @@ def pairs(n, seed=1):
 
 
 @pytest.mark.slow
-def test_embedded_bundle_round_trips(checkpoint, bundles):
-    _, config, params = checkpoint
+def test_embedded_bundle_round_trips(tiny_checkpoint, bundles):
+    _, config, params = tiny_checkpoint
     left, right = pairs(3)  # two calls of the batch-2 function, the second one padded
     model = loader.ExportedStereo(bundles[0])
     assert (model.batch, model.resolution) == (2, NATIVE)
@@ -78,8 +66,8 @@ def test_embedded_bundle_round_trips(checkpoint, bundles):
 
 
 @pytest.mark.slow
-def test_separate_bundle_round_trips_and_takes_other_weights(checkpoint, bundles, tmp_path):
-    _, config, params = checkpoint
+def test_separate_bundle_round_trips_and_takes_other_weights(tiny_checkpoint, bundles, tmp_path):
+    _, config, params = tiny_checkpoint
     left, right = pairs(2)
     separate = bundles[1]
     assert loader.weights_path(separate).is_file()
@@ -96,8 +84,8 @@ def test_separate_bundle_round_trips_and_takes_other_weights(checkpoint, bundles
 
 
 @pytest.mark.slow
-def test_export_at_another_resolution_with_blocked_bf16(checkpoint, tmp_path):
-    _, config, params = checkpoint
+def test_export_at_another_resolution_with_blocked_bf16(tiny_checkpoint, tmp_path):
+    _, config, params = tiny_checkpoint
     exp = export_forward(
         config, params, batch=1, resolution=(42, 56), dtype="bf16", attention="blocked",
         platforms=("cpu",),
@@ -113,9 +101,9 @@ def test_export_at_another_resolution_with_blocked_bf16(checkpoint, tmp_path):
         loader.ExportedStereo(path)(x[:, :28], x[:, :28])
 
 
-def test_loader_runs_without_nbs_jax(checkpoint, bundles, tmp_path):
+def test_loader_runs_without_nbs_jax(tiny_checkpoint, bundles, tmp_path):
     """The loader file, imported by path in a fresh interpreter, imports no nbs_jax module."""
-    _, config, params = checkpoint
+    _, config, params = tiny_checkpoint
     left, right = pairs(2, seed=3)
     np.save(tmp_path / "left.npy", left)
     np.save(tmp_path / "right.npy", right)
@@ -138,8 +126,8 @@ print(sorted(m for m in sys.modules if m.startswith("nbs_jax")))
     np.testing.assert_allclose(np.load(tmp_path / "out.npy"), expected, atol=1e-4)
 
 
-def test_verify_prints_the_difference(checkpoint, tmp_path, capsys):
-    argv = ["export", "--checkpoint", str(checkpoint[0]), "--platforms", "cpu", "--verify",
+def test_verify_prints_the_difference(tiny_checkpoint, tmp_path, capsys):
+    argv = ["export", "--checkpoint", str(tiny_checkpoint[0]), "--platforms", "cpu", "--verify",
             "-o", str(tmp_path / "v.jax")]  # fmt: skip
     assert main(argv) == 0
     printed = capsys.readouterr().out
@@ -148,8 +136,8 @@ def test_verify_prints_the_difference(checkpoint, tmp_path, capsys):
     assert "--verify" in capsys.readouterr().err  # cannot run a CUDA-only bundle here
 
 
-def test_bad_bundles_and_options(checkpoint, tmp_path):
-    _, config, params = checkpoint
+def test_bad_bundles_and_options(tiny_checkpoint, tmp_path):
+    _, config, params = tiny_checkpoint
     (tmp_path / "junk.jax").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="junk.jax is not an nbs export bundle"):
         loader.ExportedStereo(tmp_path / "junk.jax")

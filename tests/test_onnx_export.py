@@ -10,38 +10,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import TINY_MODEL, random_params
+from helpers import EXPORT_NATIVE
 
 pytest.importorskip("jax2onnx")
 onnx = pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 
-from nbs_jax.checkpoint import save_checkpoint  # noqa: E402
 from nbs_jax.cli import main  # noqa: E402
-from nbs_jax.config import load_config  # noqa: E402
 from nbs_jax.errors import InputError  # noqa: E402
 from nbs_jax.inference import onnx_export  # noqa: E402
 from nbs_jax.inference.predictor import model_forward  # noqa: E402
 from nbs_jax.pos_embed import fixed_grids, resample_grid  # noqa: E402
 
-NATIVE = (28, 42)
-TINY = [*TINY_MODEL, f"resolution={NATIVE}"]
+NATIVE = EXPORT_NATIVE
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    config = load_config("nbs_tiny", TINY)
-    params = random_params(config)
-    root = tmp_path_factory.mktemp("run")
-    save_checkpoint(root, 1, params, config)
-    return root, config, params
-
-
-@pytest.fixture(scope="module")
-def fp32_file(checkpoint, tmp_path_factory):
+def fp32_file(tiny_checkpoint, tmp_path_factory):
     """`nbs export --format onnx --verify`, dynamic batch, and what it printed."""
     out = tmp_path_factory.mktemp("onnx") / "model.onnx"
-    argv = ["export", "--checkpoint", str(checkpoint[0]), "--format", "onnx", "-o", str(out),
+    argv = ["export", "--checkpoint", str(tiny_checkpoint[0]), "--format", "onnx", "-o", str(out),
             "--verify"]  # fmt: skip
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
@@ -58,9 +46,9 @@ def pairs(n, seed=1):
 
 
 @pytest.mark.slow  # pays for the first conversion (the fixture): ~15 s on 2 cores
-def test_onnx_runs_in_a_fresh_interpreter_and_equals_jax(checkpoint, fp32_file, tmp_path):
+def test_onnx_runs_in_a_fresh_interpreter_and_equals_jax(tiny_checkpoint, fp32_file, tmp_path):
     """onnxruntime alone, in a new process, at batch 1 and 3 of one file."""
-    _, config, params = checkpoint
+    _, config, params = tiny_checkpoint
     path, _ = fp32_file
     inputs = {n: pairs(n, seed=n) for n in (1, 3)}
     for n, (left, right) in inputs.items():
@@ -93,21 +81,21 @@ print(sorted(m for m in sys.modules if m.split(".")[0] in ("jax", "nbs_jax", "fl
         assert np.abs(expected[:, :, 1:] - expected[:, :, :-1]).max() > 0.1  # not a flat map
 
 
-def test_verify_flag_and_metadata(checkpoint, fp32_file):
+def test_verify_flag_and_metadata(tiny_checkpoint, fp32_file):
     path, printed = fp32_file
     diff = float(printed.split("max abs diff ")[1].split(" px")[0])
     assert 0 <= diff <= 1e-4, printed
     meta = onnx_export.onnx_metadata(path)
     assert meta["format"] == onnx_export.FORMAT and meta["dtype"] == "fp32"
     assert (meta["height"], meta["width"], meta["batch"]) == ("28", "42", "batch")
-    assert meta["checkpoint"] == str(checkpoint[0].resolve())
+    assert meta["checkpoint"] == str(tiny_checkpoint[0].resolve())
     assert '"size": "test"' in meta["config"]
 
 
-def test_the_positional_grid_is_a_constant_of_the_graph(checkpoint, fp32_file):
+def test_the_positional_grid_is_a_constant_of_the_graph(tiny_checkpoint, fp32_file):
     """No resize in the graph, and the 8x8 learned grid is not in it: the export
     holds the grid resampled to the 2x3 token grid."""
-    _, config, params = checkpoint
+    _, config, params = tiny_checkpoint
     model = onnx.load(str(fp32_file[0]))
     assert not {"Resize", "Loop", "Scan"} & {n.op_type for n in model.graph.node}
     shapes = [tuple(i.dims) for i in model.graph.initializer]
@@ -161,8 +149,8 @@ def test_with_matmuls_keeps_every_product():
     assert jax.eval_shape(projection, spec).shape == (batch, 5, 6)
 
 
-def test_fp16_has_half_size_weights_and_matches_fp16_jax(checkpoint, fp32_file, tmp_path):
-    _, config, params = checkpoint
+def test_fp16_has_half_size_weights_and_matches_fp16_jax(tiny_checkpoint, fp32_file, tmp_path):
+    _, config, params = tiny_checkpoint
     path = onnx_export.export_onnx(config, params, tmp_path / "fp16.onnx", dtype="fp16")[0]
     model = onnx.load(str(path))
     biggest = max(model.graph.initializer, key=lambda i: int(np.prod(i.dims)))
@@ -180,8 +168,8 @@ def test_fp16_has_half_size_weights_and_matches_fp16_jax(checkpoint, fp32_file, 
     assert out.dtype == np.float32  # float32 in and out, fp16 inside
 
 
-def test_fixed_batch(checkpoint, tmp_path):
-    _, config, params = checkpoint
+def test_fixed_batch(tiny_checkpoint, tmp_path):
+    _, config, params = tiny_checkpoint
     path = onnx_export.export_onnx(config, params, tmp_path / "b2.onnx", batch=2, opset=20)[0]
     model = onnx.load(str(path))
     dims = [d.dim_value for d in model.graph.input[0].type.tensor_type.shape.dim]
@@ -189,8 +177,8 @@ def test_fixed_batch(checkpoint, tmp_path):
     assert onnx_export.verify(path, config, params)["jax"] <= 1e-4
 
 
-def test_bad_options_are_refused(checkpoint, tmp_path, capsys):
-    root, config, params = checkpoint
+def test_bad_options_are_refused(tiny_checkpoint, tmp_path, capsys):
+    root, config, params = tiny_checkpoint
     base = ["export", "--checkpoint", str(root), "-o", str(tmp_path / "x.onnx")]
     cases = {
         ("--format", "onnx", "--dtype", "bf16"): "fp32 or fp16",
