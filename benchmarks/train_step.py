@@ -52,12 +52,14 @@ GB = 1024**3
 
 
 class Case:
-    """A config's train step on one device, with random parameters and batch."""
+    """A config's train step on the first `devices` devices (default mesh: FSDP
+    over all of them), with random parameters and batch."""
 
-    def __init__(self, name: str, overrides: list[str]):
-        self.config = load_config(name, ["train.microbatches=1", "mesh.data=1", *overrides])
+    def __init__(self, name: str, overrides: list[str], devices: int = 1):
+        mesh = ["mesh.data=1", f"mesh.fsdp={devices}"]
+        self.config = load_config(name, ["train.microbatches=1", *mesh, *overrides])
         c = self.config
-        self.mesh = mesh_lib.make_mesh(c.mesh, jax.devices()[:1])
+        self.mesh = mesh_lib.make_mesh(c.mesh, jax.devices()[:devices])
         self.rules = partitioning.logical_rules(c.mesh, self.mesh)
         self.model = build_model(c)
         self.tx, self.schedules = build_optimizer(c, abstract_params(self.model, c))

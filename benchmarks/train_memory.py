@@ -1,0 +1,137 @@
+"""Compiled memory of the ViT-L train step per device, at the paper's resolutions and past them.
+
+    python benchmarks/train_memory.py                          # the full table (long)
+    python benchmarks/train_memory.py --resolutions 1932x1330 --devices 1
+    python benchmarks/train_memory.py --set model.scan_layers=true --set model.remat=true
+
+Nothing runs: each case lowers and compiles the real train step of
+`nbs_jax.train.step` (loss, Muon-AdamW, clipping, donation) for abstract
+inputs and reads XLA's `memory_analysis()` of the compiled, partitioned
+program, i.e. per device. Peak = arguments + outputs + temporaries - donated
+aliases, so params, grads and optimizer state are included.
+
+The base config is `stage2_highres_1932x1330` (the paper's last high-resolution
+stage: bf16 compute, blocked attention, PE grid 296) at batch 1 per device;
+`--set` overrides apply on top, and the row names the remat and scan
+settings that were used. N devices are simulated CPU devices
+(`--xla_force_host_platform_device_count`), one subprocess per case, laid out
+as FSDP over all of them: the mesh has no sequence axis yet, so activations
+are not sharded over devices beyond the batch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+GIB = 1024**3
+BASE = "stage2_highres_1932x1330"
+RESOLUTIONS = ("966x546", "1932x1330", "2872x1984", "3840x2160")
+
+
+def _wh(text: str) -> tuple[int, int]:
+    w, h = (int(v) for v in text.lower().split("x"))
+    return w, h
+
+
+def child(args: argparse.Namespace) -> None:
+    import jax
+    from train_step import Case
+
+    w, h = _wh(args.resolution)
+    devices = args.devices
+    overrides = [f"resolution=({h},{w})", f"train.batch_size={devices}", *args.set]
+    t0 = time.perf_counter()
+    case = Case(args.config, overrides, devices=devices)
+    m = case.compile().memory_analysis()
+    compile_s = time.perf_counter() - t0
+    c = case.config.model
+    peak = (
+        m.argument_size_in_bytes
+        + m.output_size_in_bytes
+        + m.temp_size_in_bytes
+        - m.alias_size_in_bytes
+    )
+    row = {
+        "resolution": args.resolution,
+        "devices": devices,
+        "mesh": dict(case.mesh.shape),
+        "backend": jax.devices()[0].platform,
+        "remat": bool(c.remat),
+        "remat_policy": str(c.get("remat_policy", "")),
+        "scan_layers": bool(c.get("scan_layers", False)),
+        "attention": str(c.attention),
+        "dtype": str(c.dtype),
+        "state_gib": m.argument_size_in_bytes / GIB,
+        "temporaries_gib": m.temp_size_in_bytes / GIB,
+        "peak_gib": peak / GIB,
+        "compile_s": compile_s,
+    }
+    print("ROW " + json.dumps(row), flush=True)
+
+
+def run_case(resolution: str, devices: int, args: argparse.Namespace) -> dict | None:
+    env = dict(
+        os.environ,
+        JAX_PLATFORMS="cpu",
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+    )
+    cmd = [sys.executable, __file__, "--child", "--config", args.config,
+           "--resolution", resolution, "--devices", str(devices)]  # fmt: skip
+    for item in args.set:
+        cmd += ["--set", item]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    rows = [line[4:] for line in proc.stdout.splitlines() if line.startswith("ROW ")]
+    if proc.returncode or not rows:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+        print(f"{resolution:>10} {devices:>3} devices: failed: {' | '.join(tail)}", flush=True)
+        return None
+    return json.loads(rows[0])
+
+
+def print_row(r: dict) -> None:
+    mesh = " ".join(f"{k}={v}" for k, v in r["mesh"].items() if v > 1) or "one device"
+    settings = f"remat={r['remat']}" + (f"({r['remat_policy']})" if r["remat"] else "")
+    settings += f" scan={r['scan_layers']} {r['attention']} {r['dtype']}"
+    print(
+        f"{r['resolution']:>10} {r['devices']:>3} {mesh:<14} {r['peak_gib']:9.1f} "
+        f"{r['temporaries_gib']:9.1f} {r['state_gib']:8.2f} {r['compile_s']:8.0f}  {settings}",
+        flush=True,
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default=BASE)
+    parser.add_argument("--resolutions", default=",".join(RESOLUTIONS))
+    parser.add_argument("--devices", default="1,8,16", help="comma-separated device counts")
+    parser.add_argument("--set", action="append", default=[], help="config override a.b=value")
+    parser.add_argument("--json", help="append every row to this JSONL file")
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--resolution", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        args.devices = int(args.devices)
+        child(args)
+        return
+
+    print(f"train-step memory per device, config {args.config}, overrides {args.set or 'none'}")
+    print(f"{'WxH':>10} {'dev':>3} {'mesh':<14} {'peak GiB':>9} {'temp GiB':>9} "
+          f"{'state':>8} {'compile':>8}  settings")  # fmt: skip
+    for resolution in args.resolutions.split(","):
+        for devices in (int(d) for d in args.devices.split(",")):
+            row = run_case(resolution, devices, args)
+            if row is None:
+                continue
+            print_row(row)
+            if args.json:
+                with open(args.json, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+
+
+if __name__ == "__main__":
+    main()
