@@ -58,6 +58,15 @@ def base_config() -> ConfigDict:
     c.model.attention_block_size = 256  # key/query block for "blocked"; 256 is fastest on CPU
     c.model.dtype = "float32"  # compute dtype; params stay float32
     c.model.remat = False  # rematerialise each transformer block
+    # What remat keeps for the backward pass (nbs_jax.vit.REMAT_POLICIES):
+    # "nothing_saveable" (least memory), "dots_saveable" (every matmul output)
+    # or "dots_with_no_batch_dims_saveable" (projections and MLP, not attention).
+    c.model.remat_policy = "nothing_saveable"
+    # Run the layers as nn.scan segments over repeated (local,) / (local,
+    # global) units (nbs_jax.layer_stack): one compiled body per segment
+    # instead of per layer. Stacked params get a leading 'layers' axis;
+    # checkpoints and init_from convert between the two layouts.
+    c.model.scan_layers = False
     # Options for training from scratch (nbs_jax.vit.AttentionOptions); all off
     # in the paper's configs, which start from DINOv2.
     c.model.qk_norm = False  # LayerNorm with a learnable gain on q and k

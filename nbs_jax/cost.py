@@ -53,9 +53,10 @@ def xla_flops(fn, *args) -> float:
 
 
 def forward_cost(config: ConfigDict, batch: int = 1) -> ForwardCost:
-    # Count with the plain XLA attention: the blocked one runs in loops, whose
-    # bodies XLA's cost analysis counts once. The arithmetic is the same.
-    model = build_model(config, attention="xla")
+    # Count with the plain XLA attention and unrolled layers: the blocked
+    # attention and scanned layers run in loops, whose bodies XLA's cost
+    # analysis counts once. The arithmetic is the same.
+    model = build_model(config, attention="xla", scan_layers=False)
     boxed = abstract_params(config, model)
     params = nn.unbox(boxed)
     h, w = config.resolution

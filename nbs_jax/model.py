@@ -25,6 +25,7 @@ from nbs_jax.vit import (
     AttentionOptions,
     Encoder,
     ViTSize,
+    checkpoint_policy,
     default_decoder_layers,
     global_layers,
 )
@@ -82,7 +83,14 @@ def vit_size(model_config: ConfigDict) -> ViTSize:
     return ViTSize(**{k: (v or getattr(size, k)) for k, v in overrides.items()})
 
 
+def decoder_layers(model_config: ConfigDict, depth: int) -> tuple[int, ...]:
+    """The encoder layers the DPT reads: `model.decoder.layers`, or the size's default."""
+    return tuple(int(i) for i in model_config.decoder.layers) or default_decoder_layers(depth)
+
+
 def build_encoder(model_config: ConfigDict, **overrides: Any) -> Encoder:
+    """The encoder of `model_config`. A scanned one (`model.scan_layers`) ends its
+    segments at the decoder's layers, which therefore fix its parameter layout."""
     size = vit_size(model_config)
     if size.width % size.num_heads:
         raise ConfigError(f"width {size.width} is not divisible by num_heads {size.num_heads}")
@@ -100,6 +108,10 @@ def build_encoder(model_config: ConfigDict, **overrides: Any) -> Encoder:
         block_size=model_config.attention_block_size,
         layerscale_init=model_config.get("layerscale_init", 1e-5),
         remat=model_config.remat,
+        # .get: configs saved before these keys existed are unrolled.
+        remat_policy=model_config.get("remat_policy", "nothing_saveable"),
+        scan_layers=bool(model_config.get("scan_layers", False)),
+        scan_outputs=decoder_layers(model_config, size.depth),
         dtype=parse_dtype(model_config.dtype),
         options=attention_options(model_config),
         pos_init_std=model_config.init.pos_embed_std,
@@ -107,6 +119,7 @@ def build_encoder(model_config: ConfigDict, **overrides: Any) -> Encoder:
         pos_init=model_config.init.pos_embed,
     )
     kwargs.update(overrides)
+    checkpoint_policy(kwargs["remat_policy"])  # a bad name fails at build, not at trace
     return Encoder(**kwargs)
 
 
@@ -151,7 +164,7 @@ def build_model(config: ConfigDict, **overrides: Any) -> NBS:
     m = config.model
     dec = m.decoder
     encoder = build_encoder(m, **overrides)
-    layers = tuple(dec.layers) or default_decoder_layers(encoder.depth)
+    layers = decoder_layers(m, encoder.depth)
     if len(layers) != 4 or any(not 0 <= i < encoder.depth for i in layers):
         raise ConfigError(
             f"model.decoder.layers must be 4 indices in [0, {encoder.depth}), got {layers}"

@@ -31,6 +31,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from nbs_jax import layer_stack
 from nbs_jax.losses import valid_mask
 
 
@@ -128,13 +129,27 @@ def capturing(model: Any) -> Any:
 
 
 def captured_qk(intermediates: Mapping[str, Any]) -> dict[str, tuple[jax.Array, jax.Array]]:
-    """The (q, k) that each global block sowed, by block name, in layer order."""
+    """The (q, k) that each global block sowed, by block name (`block_NN`), in
+    layer order. A scanned encoder sows per segment unit, with a leading scan
+    axis; those are split into their layers."""
     blocks = intermediates["encoder"]
-    return {
-        name: blocks[name]["attn"]["qk"][0]
-        for name in sorted(blocks)
-        if "attn" in blocks[name] and "qk" in blocks[name]["attn"]
-    }
+    found = {}
+    for name, node in blocks.items():
+        span = layer_stack.segment_span(name)
+        units = node.items() if span else [(None, node)]
+        for unit, sown in units:
+            if "attn" not in sown or "qk" not in sown["attn"]:
+                continue
+            q, k = sown["attn"]["qk"][0]
+            if span is None:
+                found[name] = (q, k)
+                continue
+            repeats = q.shape[0]  # unit j of the segment: layers first + r * period + j
+            period = (span[1] - span[0] + 1) // repeats
+            j = int(unit.removeprefix("unit_"))
+            for r in range(repeats):
+                found[layer_stack.block_name(span[0] + r * period + j)] = (q[r], k[r])
+    return dict(sorted(found.items()))
 
 
 def aux_weight(config_aux: Any, step: jax.Array) -> jax.Array:

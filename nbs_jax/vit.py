@@ -13,6 +13,12 @@ not tell whose token it sees. We add a learned per-view embedding (2, D) to
 every token of a view (cls and registers included) after the positional
 embedding. It is our choice: the paper does not say how views are told apart.
 
+`scan_layers` runs the layers as `nn.scan`s over repeated units of blocks
+(nbs_jax.layer_stack says which, and converts parameters between the two
+layouts): XLA compiles one body per segment instead of 24 blocks, and on
+backends that drop remat's barriers in unrolled code (XLA:CPU) the scan keeps
+them. The network and its outputs are the same.
+
 Options for models trained from scratch (all off by default, so the paper's
 configs stay DINOv2-faithful; see `AttentionOptions`): mimetic q/k/v/out
 initialisation, QK-norm, 2D axial RoPE, and the init scale of the positional
@@ -31,6 +37,7 @@ import numpy as np
 
 from nbs_jax.attention import get_attention
 from nbs_jax.errors import ConfigError, InputError
+from nbs_jax.layer_stack import LAYERS_AXIS, Segment, block_name, scan_segments, unit_name
 from nbs_jax.pos_embed import resample_grid
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -58,6 +65,28 @@ VIT_SIZES: dict[str, ViTSize] = {
 _DECODER_LAYERS = {24: (4, 11, 17, 23), 12: (2, 5, 8, 11)}
 
 SCHEDULES = ("nbs", "da3", "all_local", "all_global")
+
+# What the backward pass may keep from a rematerialised block's forward
+# (`model.remat_policy`); everything else is recomputed.
+REMAT_POLICIES = {
+    # Only the block's input: the least memory, one extra forward per block.
+    "nothing_saveable": jax.checkpoint_policies.nothing_saveable,
+    # Every matmul output too (attention scores included): only elementwise
+    # work is recomputed, and most activations are kept.
+    "dots_saveable": jax.checkpoint_policies.dots_saveable,
+    # Matmuls without batch dimensions, i.e. the projections and MLP but not
+    # the per-head q.k and attention.v products, whose (N x N) scores dominate.
+    "dots_with_no_batch_dims_saveable": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
+}
+
+
+def checkpoint_policy(name: str):
+    """The `jax.checkpoint` policy of a `model.remat_policy` name."""
+    if name not in REMAT_POLICIES:
+        raise ConfigError(
+            f"model.remat_policy must be one of {tuple(REMAT_POLICIES)}, got {name!r}"
+        )
+    return REMAT_POLICIES[name]
 
 
 def default_decoder_layers(depth: int) -> tuple[int, ...]:
@@ -204,6 +233,7 @@ def pos_grid_init(kind: str, std: float) -> nn.initializers.Initializer:
     if kind == "normal":
         return nn.initializers.normal(std)
     if kind == "sincos":
+
         def init(key, shape, dtype=jnp.float32):
             del key
             return jnp.asarray(std * sincos_grid(shape[0], shape[-1]), dtype)
@@ -386,9 +416,47 @@ class Block(nn.Module):
         return nn.with_logical_constraint(x, ("batch", "view", "length", "embed"))
 
 
+class _Unit(nn.Module):
+    """One scan step of a segment: `len(pattern)` consecutive blocks, with
+    `pattern[j]` telling whether block j is global. The carry is the tokens."""
+
+    pattern: tuple[bool, ...]
+    num_heads: int
+    mlp_dim: int
+    attention: str = "xla"
+    block_size: int = 256
+    layerscale_init: float = 1e-5
+    dtype: jnp.dtype = jnp.float32
+    options: AttentionOptions = AttentionOptions()
+
+    @nn.compact
+    def __call__(
+        self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None
+    ) -> tuple[jax.Array, None]:
+        for j, is_global in enumerate(self.pattern):
+            x = Block(
+                self.num_heads,
+                self.mlp_dim,
+                is_global=is_global,
+                attention=self.attention,
+                block_size=self.block_size,
+                layerscale_init=self.layerscale_init,
+                dtype=self.dtype,
+                options=self.options,
+                name=unit_name(j),
+            )(x, rope)
+        return x, None
+
+
 class Encoder(nn.Module):
     """DINOv2-with-registers ViT over V views. Returns the final-normed tokens of
-    the requested layers, each (B, V, N, D) with N = 1 + registers + h*w."""
+    the requested layers, each (B, V, N, D) with N = 1 + registers + h*w.
+
+    With `scan_layers`, the layers run as the `nn.scan` segments of
+    `nbs_jax.layer_stack.scan_segments`, which end at every layer of
+    `scan_outputs` (the decoder's layers): only those layers (and the last)
+    can be requested, and they fix the parameter layout.
+    """
 
     width: int
     depth: int
@@ -403,6 +471,9 @@ class Encoder(nn.Module):
     block_size: int = 256
     layerscale_init: float = 1e-5
     remat: bool = False
+    remat_policy: str = "nothing_saveable"  # a key of REMAT_POLICIES
+    scan_layers: bool = False
+    scan_outputs: tuple[int, ...] = ()
     dtype: jnp.dtype = jnp.float32
     options: AttentionOptions = AttentionOptions()
     # Init std of the positional grid and the view embedding (DINOv2: 0.02).
@@ -476,8 +547,11 @@ class Encoder(nn.Module):
             head_dim = d // self.num_heads
             rope = rope_tables((h, w), prefix.shape[0], head_dim, self.options.rope_base)
 
-        block_cls = nn.remat(Block) if self.remat else Block
         norm = layer_norm(self.dtype, "norm")
+        if self.scan_layers:
+            return self._scanned(x, rope, norm, layers)
+        policy = checkpoint_policy(self.remat_policy)
+        block_cls = nn.remat(Block, policy=policy) if self.remat else Block
         wanted = set(layers)
         outputs = {}
         for i in range(self.depth):
@@ -490,10 +564,61 @@ class Encoder(nn.Module):
                 layerscale_init=self.layerscale_init,
                 dtype=self.dtype,
                 options=self.options,
-                name=f"block_{i:02d}",
+                name=block_name(i),
             )(x, rope)
             if i in wanted:
                 outputs[i] = norm(x)
+        return [outputs[i] for i in layers]
+
+    def segments(self) -> tuple[Segment, ...]:
+        """The scanned layout: `nn.scan` segments ending at every `scan_outputs` layer."""
+        return scan_segments(self.depth, self.global_layers, self.scan_outputs)
+
+    def _scanned(
+        self,
+        x: jax.Array,
+        rope: tuple[jax.Array, jax.Array] | None,
+        norm: nn.LayerNorm,
+        layers: Sequence[int],
+    ) -> list[jax.Array]:
+        segments = self.segments()
+        ends = {seg.stop - 1 for seg in segments}
+        inside = sorted(set(layers) - ends)
+        if inside:
+            raise InputError(
+                f"a scanned encoder returns only the last layer of a segment {sorted(ends)}; "
+                f"layers {inside} lie inside one (its segments end at Encoder.scan_outputs, "
+                "the decoder's layers: model.decoder.layers)"
+            )
+        unit = _Unit
+        if self.remat:
+            # prevent_cse=False: the forward scan and the backward one (which
+            # recomputes) are separate loops, so CSE cannot merge them anyway,
+            # and the optimization barrier would only slow the body down.
+            unit = nn.remat(_Unit, policy=checkpoint_policy(self.remat_policy), prevent_cse=False)
+        outputs = {}
+        for seg in segments:
+            stack = nn.scan(
+                unit,
+                variable_axes={"params": 0, "intermediates": 0},
+                split_rngs={"params": True},
+                in_axes=(nn.broadcast,),
+                length=seg.repeats,
+                metadata_params={nn.PARTITION_NAME: LAYERS_AXIS},
+            )
+            x, _ = stack(
+                pattern=tuple(seg.layer(0, j) in self.global_layers for j in range(seg.period)),
+                num_heads=self.num_heads,
+                mlp_dim=self.mlp_dim,
+                attention=self.attention,
+                block_size=self.block_size,
+                layerscale_init=self.layerscale_init,
+                dtype=self.dtype,
+                options=self.options,
+                name=seg.name,
+            )(x, rope)
+            if seg.stop - 1 in layers:
+                outputs[seg.stop - 1] = norm(x)
         return [outputs[i] for i in layers]
 
 

@@ -11,6 +11,7 @@ import flax.linen as nn
 import jax
 import pytest
 
+from nbs_jax import layer_stack
 from nbs_jax.config import base_config
 from nbs_jax.model import abstract_params
 from nbs_jax.optim import MatrixSpec, decay_mask, matrix_specs, param_labels
@@ -137,11 +138,42 @@ def test_weight_decay_only_on_kernels():
 
 
 def test_scanned_block_stack_gets_a_batch_axis():
-    spec = matrix_spec("encoder/blocks/attn/query/kernel", (24, 1024, 16, 64))
+    spec = matrix_spec("encoder/blocks_06_11/unit_1/attn/query/kernel", (3, 1024, 16, 64))
     assert spec == MatrixSpec(fan_in=(1,), fan_out=(2, 3), batch=(0,))
-    assert matrix_spec("encoder/blocks/mlp/fc2/kernel", (24, 4096, 1024)) == MatrixSpec(
-        (1,), (2,), (0,)
+    assert matrix_spec("encoder/blocks_00_04/unit_0/mlp/fc2/kernel", (5, 4096, 1024)) == (
+        MatrixSpec((1,), (2,), (0,))
     )
-    assert matrix_spec("encoder/blocks/attn/query/bias", (24, 16, 64)) is None
+    assert matrix_spec("encoder/blocks_06_11/unit_0/attn/query/bias", (3, 16, 64)) is None
     with pytest.raises(ValueError, match="fewer"):
         matrix_spec("encoder/block_00/attn/out/kernel", (1024, 1024))
+    with pytest.raises(ValueError, match="more axes .* leading layers axis"):
+        matrix_spec("encoder/blocks_06_11/unit_0/mlp/fc1/kernel", (3, 1, 1024, 4096))
+    with pytest.raises(ValueError, match="more axes"):  # unrolled leaves are never stacked
+        matrix_spec("encoder/block_00/mlp/fc1/kernel", (3, 1024, 4096))
+
+
+def test_scanned_vit_l_gets_the_labels_of_its_unrolled_layers():
+    config = base_config()
+    config.resolution = (28, 28)
+    config.model.scan_layers = True
+    scanned = nn.unbox(abstract_params(config))
+    segments = layer_stack.layout_of(scanned)
+    assert [s.name for s in segments][-1] == "blocks_18_23"
+    labels, specs = _flat(param_labels(scanned)), _flat(matrix_specs(scanned))
+    want, want_specs = expected_labels(False), _flat(matrix_specs(vit_l_params()))
+    paths = set()
+    for path, label in labels.items():
+        parts = path.split("/")
+        seg = next((s for s in segments if s.name == parts[1]), None)
+        if seg is None:  # not a block: the same path in both layouts
+            assert label == want[path], path
+            paths.add(path)
+            continue
+        j = int(parts[2].removeprefix("unit_"))
+        for r in range(seg.repeats):  # every layer of the stack has this label and view
+            unrolled = "/".join(["encoder", f"block_{seg.layer(r, j):02d}", *parts[3:]])
+            assert label == want[unrolled], path
+            spec = want_specs.get(unrolled)
+            assert specs.get(path) == (spec and spec.shifted(1)), path
+            paths.add(unrolled)
+    assert paths == set(want)

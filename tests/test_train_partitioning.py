@@ -12,9 +12,11 @@ from jax.sharding import PartitionSpec as P
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError
 from nbs_jax.model import build_model
+from nbs_jax.optim import build_optimizer
+from nbs_jax.optim.labels import path_str
 from nbs_jax.train import mesh as mesh_lib
 from nbs_jax.train import partitioning
-from nbs_jax.train.state import abstract_params, param_logical_axes
+from nbs_jax.train.state import abstract_params, param_logical_axes, state_shardings
 
 
 def _config(*overrides):
@@ -119,3 +121,34 @@ def test_model_params_shard_as_the_presets_say():
     assert shardings["encoder"]["pos_embed"].spec == P(None, None, "fsdp")
     assert shardings["decoder"]["head_conv2"]["kernel"].spec == P(None, None, None, "fsdp")
     assert partitioning.batch_shards(mesh, rules) == 4
+
+
+def test_scanned_layers_shard_like_unrolled_ones_with_the_layers_axis_whole():
+    config = _config(
+        "model.depth=8",
+        "model.decoder.layers=(1,2,3,7)",
+        "model.scan_layers=true",
+        "mesh.fsdp=2",
+        "mesh.tensor=2",
+        "mesh.fsdp_min_size=1",
+    )
+    model = build_model(config)
+    mesh = mesh_lib.make_mesh(config.mesh)
+    rules = partitioning.logical_rules(config.mesh, mesh)
+    assert ("layers", None) in rules
+    tx, _ = build_optimizer(config, abstract_params(model, config))
+    abstract, shardings = state_shardings(model, config, tx, mesh, rules)
+    stack = shardings.params["encoder"]["blocks_04_07"]["unit_1"]
+    query = abstract.params["encoder"]["blocks_04_07"]["unit_1"]["attn"]["query"]["kernel"]
+    assert query.shape == (2, 32, 2, 16)  # layers 5 and 7
+    assert stack["attn"]["query"]["kernel"].spec == P(None, "fsdp", "tensor", None)
+    assert stack["attn"]["out"]["kernel"].spec == P(None, "tensor", None, "fsdp")
+    assert stack["mlp"]["fc1"]["kernel"].spec == P(None, "fsdp", "tensor")
+    assert stack["norm1"]["scale"].spec == P(None, "fsdp")  # the fsdp fallback
+    # The optimizer state of a stacked leaf (Muon's momentum here) is laid out like it.
+    flat = jax.tree_util.tree_flatten_with_path(shardings.opt_state)[0]
+    momenta = [s for p, s in flat if path_str(p).endswith("blocks_04_07/unit_1/mlp/fc1/kernel")]
+    assert momenta and all(s.spec == P(None, "fsdp", "tensor") for s in momenta)
+    # The fsdp fallback never splits the layers axis, even where it is the largest.
+    spec = partitioning.mesh_spec(P("layers", "norm"), (8, 4), mesh, rules, fsdp_min_size=1)
+    assert spec == P(None, "fsdp")

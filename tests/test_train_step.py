@@ -16,6 +16,7 @@ from jax.sharding import PartitionSpec as P
 
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError
+from nbs_jax.layer_stack import stack_layers, unstack_layers
 from nbs_jax.model import build_model
 from nbs_jax.optim import build_optimizer
 from nbs_jax.train import mesh as mesh_lib
@@ -112,6 +113,35 @@ def test_data_parallel_with_gradient_accumulation_matches_one_device(reference):
     state = jax.device_put(reference[0], setup.shardings)
     new_state, metrics = setup.step_fn()(state, _batch(setup.config))
     _assert_same_step(reference, jax.device_get(new_state.params), jax.device_get(metrics))
+
+
+def test_scanned_layers_step_matches_unrolled():
+    # Depth 8, outputs (1, 2, 3, 7): scans of period 1 and 2. The scanned step
+    # runs on a data x fsdp x tensor mesh, the unrolled one on one device.
+    deep = ["model.depth=8", "model.decoder.layers=(1,2,3,7)"]
+    unrolled = Setup(deep, jax.devices()[:1])
+    scanned = Setup(
+        [*deep, "model.scan_layers=true", "mesh.data=2", "mesh.fsdp=2", "mesh.tensor=2"],
+        jax.devices(),
+    )
+    state = create_train_state(unrolled.model, unrolled.config, unrolled.tx, unrolled.shardings)
+    host = jax.device_get(state)
+    segments = scanned.model.encoder.segments()
+    stacked = host.replace(
+        params=stack_layers(host.params, segments),
+        opt_state=stack_layers(host.opt_state, segments),
+    )
+    stacked = jax.device_put(stacked, scanned.shardings)
+
+    batch = _batch(unrolled.config)
+    new_u, metrics_u = unrolled.step_fn()(state, batch)
+    new_s, metrics_s = scanned.step_fn()(stacked, batch)
+    reference = (None, jax.device_get(new_u.params), jax.device_get(metrics_u))
+    _assert_same_step(
+        reference, unstack_layers(jax.device_get(new_s.params)), jax.device_get(metrics_s)
+    )
+    opt_u, opt_s = jax.device_get(new_u.opt_state), unstack_layers(jax.device_get(new_s.opt_state))
+    assert _max_abs_diff(opt_s, opt_u) < 1e-6
 
 
 def test_batch_layout_is_checked():

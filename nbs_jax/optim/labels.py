@@ -1,6 +1,7 @@
 """Which optimizer, matrix view and weight decay each parameter gets, by path.
 
-Paths are the '/'-joined flax names, e.g. `encoder/block_03/attn/query/kernel`.
+Paths are the '/'-joined flax names, e.g. `encoder/block_03/attn/query/kernel`
+(or, scanned, `encoder/blocks_06_11/unit_1/attn/query/kernel`).
 Muon takes the transformer blocks' weight matrices, the layers it was designed
 for (Jordan 2024; Liu et al. 2025). Everything else goes to AdamW: the patch
 embedding and the positional grid (input layers, whose gradients are not
@@ -26,10 +27,12 @@ from nbs_jax.optim.muon import MatrixSpec
 MUON = "muon"
 ADAMW = "adamw"
 
-# `block_\d+` for a plain stack of blocks, `blocks` for an nn.scan stack whose
-# kernels carry a leading layer axis; leading axes beyond the spec's rank are
-# batch axes that Newton-Schulz maps over.
-_BLOCK = r"encoder/(?:block_\d+|blocks)"
+# `block_NN` for an unrolled layer, `blocks_SS_EE/unit_J` for position J of
+# an nn.scan segment (nbs_jax.layer_stack), whose leaves carry a leading
+# `layers` axis: a batch axis that Newton-Schulz maps over, so every layer is
+# orthogonalised on its own.
+_BLOCK = r"encoder/(?:block_\d+|blocks_\d+_\d+/unit_\d+)"
+_STACKED = re.compile(r"encoder/blocks_\d+_\d+/unit_\d+/")
 BLOCK_MATRICES: tuple[tuple[str, MatrixSpec], ...] = (
     # DenseGeneral (D, H, hd): input D, output H*hd.
     (rf"{_BLOCK}/attn/(?:query|key|value)/kernel", MatrixSpec(fan_in=(0,), fan_out=(1, 2))),
@@ -68,12 +71,16 @@ def matrix_spec(
     rules = BLOCK_MATRICES + (DECODER_CONVS if muon_on_convs else ())
     for pattern, spec in rules:
         if re.fullmatch(pattern, path):
+            if _STACKED.match(path):
+                spec = spec.shifted(1)  # the scan's leading layers axis
             rank = len(spec.fan_in) + len(spec.fan_out) + len(spec.batch)
-            if len(shape) < rank:
+            if len(shape) != rank:
+                stacked = " (with its leading layers axis)" if _STACKED.match(path) else ""
+                fewer = "fewer" if len(shape) < rank else "more"
                 raise ValueError(
-                    f"{path}: shape {shape} has fewer than the {rank} axes its rule needs"
+                    f"{path}: shape {shape} has {fewer} axes than the {rank} its rule "
+                    f"needs{stacked}"
                 )
-            spec = spec.shifted(len(shape) - rank) if len(shape) > rank else spec
             spec.check(shape)
             return spec
     return None

@@ -1,7 +1,8 @@
 """Logical-axis rules: how the model's named axes map onto the mesh.
 
 The model names every parameter axis ('embed', 'heads', 'head_dim', 'mlp',
-'conv_in', 'conv_out', 'norm' or None) and constrains its activations with
+'conv_in', 'conv_out', 'norm', 'layers' (the leading axis of scanned layers,
+`model.scan_layers`) or None) and constrains its activations with
 ('batch', 'view', 'length', 'embed'), ('batch', 'length', 'heads',
 'head_dim') and ('batch', 'length', 'mlp'). A rule set is an ordered tuple of
 (logical axis, mesh axes) pairs; flax applies them in order and skips a rule
@@ -18,6 +19,10 @@ fsdp, keep 'embed' whole. Presets (`mesh.rules`):
   over tensor; the batch over data and fsdp.
 - "fsdp_tp": both.
 - "auto" (default): the preset that uses every mesh axis larger than 1.
+
+Every preset keeps 'layers' replicated (and the fsdp fallback below never
+picks it): a scan slices one layer per step, so stacked weights are sharded
+along their own axes exactly like unrolled ones.
 
 Explicit rules may be given instead, e.g. `mesh.rules=(("batch", ("data",
 "fsdp")), ("mlp", "tensor"))`. A rule that does not divide an axis (3 heads
@@ -38,6 +43,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from nbs_jax.config import ConfigDict
 from nbs_jax.errors import ConfigError
+from nbs_jax.layer_stack import LAYERS_AXIS
 from nbs_jax.train.mesh import MESH_AXES
 
 Rules = tuple[tuple[str, Any], ...]
@@ -45,12 +51,15 @@ Rules = tuple[tuple[str, Any], ...]
 _BATCH = ("batch", ("data", "fsdp"))
 _FSDP = (("embed", "fsdp"), ("conv_out", "fsdp"))
 _TENSOR = (("heads", "tensor"), ("mlp", "tensor"))
+# The leading axis of scanned (stacked) layers: each scan step slices one
+# layer out of it, which a sharded axis would turn into a gather per step.
+_LAYERS = (LAYERS_AXIS, None)
 
 PRESETS: dict[str, Rules] = {
-    "dp": (_BATCH,),
-    "fsdp": (_BATCH, *_FSDP),
-    "tp": (_BATCH, *_TENSOR),
-    "fsdp_tp": (_BATCH, *_TENSOR, *_FSDP),
+    "dp": (_BATCH, _LAYERS),
+    "fsdp": (_BATCH, *_FSDP, _LAYERS),
+    "tp": (_BATCH, *_TENSOR, _LAYERS),
+    "fsdp_tp": (_BATCH, *_TENSOR, *_FSDP, _LAYERS),
 }
 
 
@@ -113,7 +122,8 @@ def mesh_spec(
     fsdp_min_size: int = 0,
 ) -> PartitionSpec:
     """The mesh PartitionSpec of one array from its logical axes and shape."""
-    spec = list(nn.logical_to_mesh_axes(tuple(logical or ()), rules)) if logical else []
+    names = tuple(logical or ())
+    spec = list(nn.logical_to_mesh_axes(names, rules)) if logical else []
     spec += [None] * (len(shape) - len(spec))
     # Uneven shards would need padding; replicate such an axis instead.
     spec = [
@@ -126,7 +136,12 @@ def mesh_spec(
         and any(_uses_fsdp(axes) for _, axes in rules)
         and math.prod(shape) >= max(fsdp_min_size, 1)
     ):
-        free = [i for i, a in enumerate(spec) if a is None and shape[i] % fsdp == 0]
+        # Never the layers axis of a stack: its slices are taken one per scan step.
+        free = [
+            i
+            for i, a in enumerate(spec)
+            if a is None and shape[i] % fsdp == 0 and names[i : i + 1] != (LAYERS_AXIS,)
+        ]
         if free:
             spec[max(free, key=lambda i: shape[i])] = "fsdp"
     return PartitionSpec(*spec)

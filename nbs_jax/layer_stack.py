@@ -1,0 +1,281 @@
+"""Scanned layer stacks: which layers each `nn.scan` runs, and moving any
+parameter-shaped tree between the unrolled and the scanned layout.
+
+Unrolled (the default), every encoder layer is its own subtree,
+`encoder/block_NN/...`. Scanned (`model.scan_layers`), the layers are split
+into *segments*; a segment is one `nn.scan` over `repeats` copies of a *unit*
+of `period` consecutive blocks, whose parameters carry a leading `layers`
+axis of length `repeats`:
+
+    encoder/blocks_06_11/unit_1/attn/query/kernel   (3, D, H, hd)
+
+is the query kernel of layers 7, 9 and 11 (segment start 6, period 2, unit
+position 1). XLA then compiles one body per segment instead of one per layer.
+
+Where segments go (`scan_segments`). The encoder returns the final-normed
+tokens of the decoder's layers, and a scan exposes only its final carry, so
+every wanted output layer must end a segment: the layer range is cut after
+each of them. Within a cut, the unit must repeat the local/global pattern
+exactly, since `is_global` is static in a block. Greedily from the end of
+the cut, the longest tail that repeats a unit of period 1 or 2 becomes a
+segment (the shorter period wins a tie: fewer distinct bodies), and the rest
+of the cut is covered the same way. For the paper's ViT-L (depth 24, global
+7, 9, ..., 23, outputs 4, 11, 17, 23):
+
+    layers  0-4   5 x (local,)
+    layer   5     1 x (local,)
+    layers  6-11  3 x (local, global)
+    layers 12-17  3 x (local, global)
+    layers 18-23  3 x (local, global)
+
+Layout conversion (`stack_layers`, `unstack_layers`, `relayout`) works on any
+pytree that mirrors the params, wherever its encoder dict sits: the params,
+Adam's mu and nu, Muon's momentum (with `optax.MaskedNode` holes), numpy
+trees from a checkpoint, the ShapeDtypeStructs of a restore target and trees
+of NamedShardings (both gain or lose a replicated leading axis). An encoder
+dict is recognised by its `block_NN` (unrolled) or `blocks_SS_EE` (scanned)
+keys; a scanned tree's names alone determine its layout (`layout_of`), so
+checkpoints need no extra metadata to be converted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+from nbs_jax.errors import ConfigError
+
+LAYERS_AXIS = "layers"  # the logical axis of stacked parameters (replicated by default)
+MAX_PERIOD = 2  # local/global alternate: (local, global) is the longest unit needed
+
+_BLOCK = re.compile(r"block_(\d+)")
+_STACK = re.compile(r"blocks_(\d+)_(\d+)")
+_UNIT = re.compile(r"unit_(\d+)")
+
+
+@dataclasses.dataclass(frozen=True)
+class Segment:
+    """Layers [start, stop) as `repeats` scan steps over `period` blocks each."""
+
+    start: int
+    period: int
+    repeats: int
+
+    @property
+    def stop(self) -> int:
+        return self.start + self.period * self.repeats
+
+    @property
+    def name(self) -> str:
+        return f"blocks_{self.start:02d}_{self.stop - 1:02d}"
+
+    def layer(self, repeat: int, position: int) -> int:
+        """The encoder layer at scan step `repeat`, unit position `position`."""
+        return self.start + repeat * self.period + position
+
+
+Layout = tuple[Segment, ...] | None  # None: unrolled
+
+
+def block_name(layer: int) -> str:
+    """The unrolled encoder's name of `layer`."""
+    return f"block_{layer:02d}"
+
+
+def unit_name(position: int) -> str:
+    return f"unit_{position}"
+
+
+def scan_segments(
+    depth: int,
+    global_layers: Sequence[int],
+    outputs: Sequence[int],
+    max_period: int = MAX_PERIOD,
+) -> tuple[Segment, ...]:
+    """The segments of a scanned encoder (see the module doc), in layer order.
+
+    Every layer lies in exactly one segment, every one of `outputs` is the last
+    layer of one, and within a segment all scan steps see the same pattern of
+    local and global blocks.
+    """
+    bad = [i for i in outputs if not 0 <= i < depth]
+    if bad:
+        raise ConfigError(f"scanned encoder: output layers {bad} are not in [0, {depth})")
+    glob = set(global_layers)
+    is_global = [i in glob for i in range(depth)]
+    segments: list[Segment] = []
+    start = 0
+    for last in sorted({*outputs, depth - 1}):
+        segments += _cover(is_global, start, last + 1, max_period)
+        start = last + 1
+    return tuple(segments)
+
+
+def _cover(is_global: list[bool], start: int, stop: int, max_period: int) -> list[Segment]:
+    """Segments covering [start, stop): the longest periodic tail, then the rest."""
+    out: list[Segment] = []
+    while stop > start:
+        best: Segment | None = None
+        for period in range(1, min(max_period, stop - start) + 1):
+            unit = is_global[stop - period : stop]
+            repeats = 1
+            while (
+                stop - (repeats + 1) * period >= start
+                and is_global[stop - (repeats + 1) * period : stop - repeats * period] == unit
+            ):
+                repeats += 1
+            if best is None or period * repeats > best.period * best.repeats:
+                best = Segment(stop - period * repeats, period, repeats)
+        assert best is not None  # period 1 always fits a non-empty range
+        out.append(best)
+        stop = best.start
+    return out[::-1]
+
+
+# --------------------------------------------------------------------------- layouts
+
+
+def _is_unrolled(node: Any) -> bool:
+    return isinstance(node, Mapping) and any(_BLOCK.fullmatch(str(k)) for k in node)
+
+
+def _is_scanned(node: Any) -> bool:
+    return isinstance(node, Mapping) and any(_STACK.fullmatch(str(k)) for k in node)
+
+
+def segment_span(name: str) -> tuple[int, int] | None:
+    """(first, last) layer of a `blocks_SS_EE` segment name; None for other names."""
+    m = _STACK.fullmatch(str(name))
+    return (int(m.group(1)), int(m.group(2))) if m else None
+
+
+def _segments_of(encoder: Mapping[str, Any]) -> tuple[Segment, ...]:
+    """The layout a scanned encoder dict's names spell out."""
+    segments = []
+    for key, units in encoder.items():
+        if (span := segment_span(key)) is None:
+            continue
+        first, last = span
+        positions = sorted(int(u.group(1)) for k in units if (u := _UNIT.fullmatch(str(k))))
+        period = len(positions)
+        if positions != list(range(period)) or period == 0 or (last - first + 1) % period:
+            raise ValueError(f"{key}: units {sorted(units)} do not tile layers {first}-{last}")
+        segments.append(Segment(first, period, (last - first + 1) // period))
+    return tuple(sorted(segments, key=lambda s: s.start))
+
+
+def layout_of(tree: Any) -> Layout:
+    """The scanned layout of the first scanned encoder dict in `tree`, or None
+    (unrolled, or no encoder blocks at all)."""
+    found: list[tuple[Segment, ...]] = []
+
+    def visit(node: Any) -> Any:
+        if _is_scanned(node) and not found:
+            found.append(_segments_of(node))
+        return node
+
+    jax.tree.map(visit, tree, is_leaf=_is_scanned)
+    return found[0] if found else None
+
+
+def _stacked_sharding(sharding: Any, stacked: bool) -> Any:
+    """A NamedSharding with the leading axis added (replicated) or removed."""
+    if not isinstance(sharding, NamedSharding):
+        return sharding  # single-device and unset shardings fit any shape
+    spec = tuple(sharding.spec)
+    spec = (None, *spec) if stacked else spec[1:]
+    return NamedSharding(sharding.mesh, PartitionSpec(*spec))
+
+
+def _stack(leaves: Sequence[Any]) -> Any:
+    first = leaves[0]
+    if isinstance(first, jax.sharding.Sharding):  # trees of shardings
+        return _stacked_sharding(first, stacked=True)
+    if isinstance(first, jax.ShapeDtypeStruct):
+        sharding = _stacked_sharding(first.sharding, stacked=True)
+        return jax.ShapeDtypeStruct((len(leaves), *first.shape), first.dtype, sharding=sharding)
+    if all(isinstance(x, np.ndarray) for x in leaves):
+        return np.stack(leaves)  # host trees (checkpoints) stay on the host
+    return jnp.stack(leaves)
+
+
+def _take(leaf: Any, repeat: int, repeats: int, where: str) -> Any:
+    """Scan step `repeat` of a stacked leaf."""
+    if isinstance(leaf, jax.sharding.Sharding):
+        return _stacked_sharding(leaf, stacked=False)
+    if len(leaf.shape) == 0 or leaf.shape[0] != repeats:
+        raise ValueError(f"{where}: expected a leading layers axis of {repeats}, got {leaf.shape}")
+    if isinstance(leaf, jax.ShapeDtypeStruct):
+        sharding = _stacked_sharding(leaf.sharding, stacked=False)
+        return jax.ShapeDtypeStruct(leaf.shape[1:], leaf.dtype, sharding=sharding)
+    return leaf[repeat]
+
+
+def stack_layers(tree: Any, segments: Sequence[Segment]) -> Any:
+    """Unrolled -> scanned: every encoder dict's `block_NN` subtrees become the
+    `blocks_SS_EE/unit_J` stacks of `segments`; everything else is untouched."""
+    depth = segments[-1].stop if segments else 0
+
+    def convert(node: Any) -> Any:
+        if not _is_unrolled(node):
+            return node
+        layers = sorted(int(m.group(1)) for k in node if (m := _BLOCK.fullmatch(str(k))))
+        if layers != list(range(depth)):
+            raise ValueError(
+                f"stack_layers: the tree has blocks {layers}, the layout needs 0-{depth - 1}"
+            )
+        out = {k: v for k, v in node.items() if not _BLOCK.fullmatch(str(k))}
+        for seg in segments:
+            out[seg.name] = {
+                unit_name(j): jax.tree.map(
+                    lambda *xs: _stack(xs),
+                    *(node[block_name(seg.layer(r, j))] for r in range(seg.repeats)),
+                )
+                for j in range(seg.period)
+            }
+        return out
+
+    return jax.tree.map(convert, tree, is_leaf=_is_unrolled)
+
+
+def unstack_layers(tree: Any, segments: Sequence[Segment] | None = None) -> Any:
+    """Scanned -> unrolled: every encoder dict's stacks become `block_NN`
+    subtrees. The layout is read from the names; `segments`, if given, must
+    be that layout."""
+
+    def convert(node: Any) -> Any:
+        if not _is_scanned(node):
+            return node
+        found = _segments_of(node)
+        if segments is not None and tuple(segments) != found:
+            raise ValueError(f"unstack_layers: the tree is laid out as {found}, not {segments}")
+        out = {k: v for k, v in node.items() if not _STACK.fullmatch(str(k))}
+        for seg in found:
+            for j in range(seg.period):
+                unit = node[seg.name][unit_name(j)]
+                where = f"{seg.name}/{unit_name(j)}"
+                for r in range(seg.repeats):
+                    out[block_name(seg.layer(r, j))] = jax.tree.map(
+                        lambda x, r=r, n=seg.repeats, w=where: _take(x, r, n, w), unit
+                    )
+        return out
+
+    return jax.tree.map(convert, tree, is_leaf=_is_scanned)
+
+
+def relayout(tree: Any, src: Layout, dst: Layout) -> Any:
+    """`tree` moved from layout `src` to `dst` (None: unrolled); the identity
+    when they agree. Jit it with the target's out_shardings to convert sharded
+    device trees without gathering them."""
+    if src == dst:
+        return tree
+    if src is not None:
+        tree = unstack_layers(tree)  # its names say its layout, even for a subtree
+    return stack_layers(tree, dst) if dst is not None else tree

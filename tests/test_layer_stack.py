@@ -1,0 +1,315 @@
+"""Scanned layers (nbs_jax.layer_stack, `model.scan_layers`): where the segments
+go, converting trees between the layouts, and that the scanned encoder is
+the same network as the unrolled one (outputs, gradients, Muon, captured q/k)."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from helpers import TINY_MODEL, random_params
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from nbs_jax import routing
+from nbs_jax.config import load_config
+from nbs_jax.errors import ConfigError, InputError
+from nbs_jax.layer_stack import (
+    Segment,
+    layout_of,
+    relayout,
+    scan_segments,
+    stack_layers,
+    unstack_layers,
+)
+from nbs_jax.model import abstract_params, build_model
+from nbs_jax.optim import matrix_specs, scale_by_muon
+from nbs_jax.vit import REMAT_POLICIES, global_layers
+
+# Depth 8 with global layers 3, 5, 7 and outputs 1, 2, 3, 7: segments
+# 2 x (L,), 1 x (L,), 1 x (G,), 2 x (L, G), so both periods are scanned.
+DEEP = [*TINY_MODEL, "model.depth=8", "model.decoder.layers=(1,2,3,7)"]
+BASE = [*DEEP, "resolution=(28,42)", "model.layerscale_init=1.0"]
+
+
+def config(*overrides):
+    return load_config("nbs_tiny", [*BASE, *overrides])
+
+
+def _check_valid(segments, depth, global_set, outputs):
+    layers = [s.layer(r, j) for s in segments for r in range(s.repeats) for j in range(s.period)]
+    assert sorted(layers) == list(range(depth))  # every layer exactly once
+    assert [s.start for s in segments] == sorted(s.start for s in segments)
+    ends = {s.stop - 1 for s in segments}
+    assert set(outputs) <= ends and depth - 1 in ends
+    for s in segments:  # every scan step sees the same local/global pattern
+        pattern = [s.layer(0, j) in global_set for j in range(s.period)]
+        for r in range(s.repeats):
+            assert [s.layer(r, j) in global_set for j in range(s.period)] == pattern
+
+
+def test_vit_l_segments():
+    glob = global_layers("nbs", 24)
+    assert glob == (7, 9, 11, 13, 15, 17, 19, 21, 23)
+    segments = scan_segments(24, glob, (4, 11, 17, 23))
+    assert segments == (
+        Segment(0, 1, 5),  # layers 0-4: 5 x (local,)
+        Segment(5, 1, 1),  # layer 5
+        Segment(6, 2, 3),  # layers 6-11: 3 x (local, global)
+        Segment(12, 2, 3),
+        Segment(18, 2, 3),
+    )
+    assert [s.name for s in segments] == [
+        "blocks_00_04",
+        "blocks_05_05",
+        "blocks_06_11",
+        "blocks_12_17",
+        "blocks_18_23",
+    ]
+    _check_valid(segments, 24, set(glob), (4, 11, 17, 23))
+
+
+@pytest.mark.parametrize(
+    "depth, schedule, outputs",
+    [
+        (6, (1, 3, 5), (1, 3, 4, 5)),  # the demo's
+        (24, "da3", (4, 11, 17, 23)),
+        (24, "all_local", (4, 11, 17, 23)),
+        (24, "all_global", (4, 11, 17, 23)),
+        (12, "nbs", (2, 5, 8, 11)),
+        (8, "nbs", (1, 2, 3, 7)),
+        (7, (0, 2, 3), (0, 4)),  # irregular, last layer not an output
+    ],
+)
+def test_segments_are_valid(depth, schedule, outputs):
+    glob = global_layers(schedule, depth)
+    segments = scan_segments(depth, glob, outputs)
+    _check_valid(segments, depth, set(glob), outputs)
+
+
+def test_demo_segments_and_shorter_period_wins_ties():
+    assert scan_segments(6, (1, 3, 5), (1, 3, 4, 5)) == (
+        Segment(0, 2, 1),
+        Segment(2, 2, 1),
+        Segment(4, 1, 1),
+        Segment(5, 1, 1),
+    )
+    # Four local layers tile as 4 x (L,) or 2 x (L, L): one body, not two.
+    assert scan_segments(4, (), (3,)) == (Segment(0, 1, 4),)
+
+
+def test_bad_outputs_are_a_config_error():
+    with pytest.raises(ConfigError, match=r"output layers \[24\]"):
+        scan_segments(24, (), (4, 24))
+
+
+def _tree(seed=0, depth=4):
+    rng = np.random.default_rng(seed)
+    block = lambda: {
+        "attn": {"kernel": rng.standard_normal((3, 2)), "bias": rng.standard_normal(2)}
+    }
+    encoder = {f"block_{i:02d}": block() for i in range(depth)}
+    return {"encoder": {**encoder, "cls_token": rng.standard_normal(3)}, "decoder": {"w": 1.0}}
+
+
+def test_stack_and_unstack_invert_each_other():
+    tree = _tree()
+    segments = (Segment(0, 1, 2), Segment(2, 2, 1))
+    stacked = stack_layers(tree, segments)
+    enc = stacked["encoder"]
+    assert sorted(enc) == ["blocks_00_01", "blocks_02_03", "cls_token"]
+    np.testing.assert_array_equal(
+        enc["blocks_00_01"]["unit_0"]["attn"]["kernel"][1],
+        tree["encoder"]["block_01"]["attn"]["kernel"],
+    )
+    np.testing.assert_array_equal(
+        enc["blocks_02_03"]["unit_1"]["attn"]["bias"][0],
+        tree["encoder"]["block_03"]["attn"]["bias"],
+    )
+    assert isinstance(
+        enc["blocks_00_01"]["unit_0"]["attn"]["kernel"], np.ndarray
+    )  # host stays host
+    assert layout_of(stacked) == segments and layout_of(tree) is None
+    back = unstack_layers(stacked)
+    assert jax.tree.structure(back) == jax.tree.structure(tree)
+    for a, b in zip(jax.tree.leaves(back), jax.tree.leaves(tree), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert relayout(tree, None, None) is tree
+    # A layout that does not cover the tree's blocks is refused.
+    with pytest.raises(ValueError, match="needs 0-5"):
+        stack_layers(tree, (Segment(0, 2, 3),))
+    with pytest.raises(ValueError, match="laid out as"):
+        unstack_layers(stacked, (Segment(0, 1, 4),))
+
+
+def test_optimizer_states_and_restore_targets_convert():
+    # Anything mirroring the params: optax states with MaskedNode holes, and
+    # ShapeDtypeStructs / NamedShardings of a restore target.
+    params = _tree()
+    segments = (Segment(0, 2, 2),)
+    labels = jax.tree.map(lambda x: "a" if np.ndim(x) == 2 else "b", params)
+    tx = optax.partition({"a": optax.adam(1.0), "b": optax.sgd(1.0, momentum=0.9)}, labels)
+    state = tx.init(params)
+    stacked_state = stack_layers(state, segments)
+    # The same optimizer built on the stacked params has this state's structure.
+    stacked_params = stack_layers(params, segments)
+    stacked_labels = jax.tree.map(lambda x: "a" if np.ndim(x) == 3 else "b", stacked_params)
+    tx_s = optax.partition(
+        {"a": optax.adam(1.0), "b": optax.sgd(1.0, momentum=0.9)}, stacked_labels
+    )
+    assert jax.tree.structure(stacked_state) == jax.tree.structure(tx_s.init(stacked_params))
+    assert jax.tree.structure(unstack_layers(stacked_state)) == jax.tree.structure(state)
+
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:2]), ("fsdp",))
+    sds = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(
+            np.shape(x), jnp.float32, sharding=NamedSharding(mesh, P("fsdp") if np.ndim(x) else P())
+        ),
+        params,
+    )
+    kernel = stack_layers(sds, segments)["encoder"]["blocks_00_03"]["unit_1"]["attn"]["kernel"]
+    assert kernel.shape == (2, 3, 2) and kernel.sharding.spec == P(None, "fsdp")
+    shardings = stack_layers(jax.tree.map(lambda x: x.sharding, sds), segments)
+    assert shardings["encoder"]["blocks_00_03"]["unit_0"]["attn"]["bias"].spec == P(None, "fsdp")
+    back = unstack_layers(stack_layers(sds, segments))
+    assert (
+        back["encoder"]["block_03"]["attn"]["kernel"]
+        == sds["encoder"]["block_03"]["attn"]["kernel"]
+    )
+
+
+# --------------------------------------------------------------------------- the model
+
+
+def _images(seed=7):
+    k1, k2 = jax.random.split(jax.random.key(seed))
+    return jax.random.uniform(k1, (2, 28, 42, 3)), jax.random.uniform(k2, (2, 28, 42, 3))
+
+
+def _max_rel(a, b, floor=0.0):
+    """Largest leaf-wise max |a - b| / max |b|, with the scale of a leaf at least
+    `floor` times the largest |b| in the tree."""
+    a = [np.asarray(x) for x in jax.tree.leaves(a)]
+    b = [np.asarray(y) for y in jax.tree.leaves(b)]
+    assert len(a) == len(b)
+    top = max(float(np.abs(y).max()) for y in b)
+    return max(
+        float(np.abs(x - y).max()) / max(float(np.abs(y).max()), floor * top, 1e-30)
+        for x, y in zip(a, b, strict=True)
+    )
+
+
+@pytest.fixture(scope="module")
+def models():
+    unrolled, scanned = config(), config("model.scan_layers=true")
+    params = random_params(unrolled)
+    segments = build_model(scanned).encoder.segments()
+    return unrolled, scanned, params, stack_layers(params, segments)
+
+
+def test_scanned_params_are_the_unrolled_ones_stacked(models):
+    unrolled, scanned, params, stacked = models
+    boxed = abstract_params(scanned)
+    assert jax.tree.structure(nn.unbox(boxed)) == jax.tree.structure(stacked)
+    for want, got in zip(jax.tree.leaves(nn.unbox(boxed)), jax.tree.leaves(stacked), strict=True):
+        assert want.shape == got.shape
+    query = nn.get_partition_spec(boxed)["encoder"]["blocks_04_07"]["unit_1"]["attn"]["query"]
+    assert query["kernel"] == P("layers", "embed", "heads", "head_dim")
+    n = lambda tree: sum(x.size for x in jax.tree.leaves(tree))
+    assert n(stacked) == n(params)
+
+
+@pytest.mark.parametrize("remat", [False, True])
+def test_scanned_model_equals_unrolled(models, remat):
+    unrolled, scanned, params, stacked = models
+    extra = [f"model.remat={remat}", "model.remat_policy=dots_saveable"]
+    m_u, m_s = build_model(config(*extra)), build_model(config("model.scan_layers=true", *extra))
+    left, right = _images()
+
+    def run(model, p):
+        def loss(p):
+            out = model.apply({"params": p}, left, right)
+            return jnp.mean(out**2), out
+
+        return jax.jit(jax.grad(loss, has_aux=True))(p)
+
+    g_u, out_u = run(m_u, params)
+    g_s, out_s = run(m_s, stacked)
+    assert _max_rel(out_s, out_u) < 1e-6
+    assert layout_of(g_s) == m_s.encoder.segments()
+    # floor: key biases have no true gradient (softmax ignores a shift of
+    # every logit), so theirs is rounding noise of ~1e-7.
+    assert _max_rel(unstack_layers(g_s), g_u, floor=1e-3) < 1e-5
+
+
+def test_remat_policies(models):
+    _, scanned, _, stacked = models
+    left, right = _images()
+    for policy in REMAT_POLICIES:
+        for scan in (False, True):
+            cfg = config(
+                "model.remat=true", f"model.remat_policy={policy}", f"model.scan_layers={scan}"
+            )
+            model = build_model(cfg)
+            assert model.encoder.remat_policy == policy
+            p = stacked if scan else unstack_layers(stacked)
+            grads = jax.eval_shape(
+                jax.grad(lambda p, m=model: m.apply({"params": p}, left, right).sum()), p
+            )  # traces the rematerialised backward without compiling it
+            assert jax.tree.structure(grads) == jax.tree.structure(p)
+    with pytest.raises(ConfigError, match="model.remat_policy must be one of .*dots_saveable"):
+        build_model(config("model.remat=true", "model.remat_policy=everything"))
+
+
+def test_a_scanned_encoder_returns_only_segment_ends(models):
+    _, scanned, _, stacked = models
+    encoder = build_model(scanned).encoder
+    images = jnp.stack(_images(), axis=1)
+    with pytest.raises(InputError, match=r"layers \[5\] lie inside one"):
+        encoder.apply({"params": stacked["encoder"]}, images, (3, 5))
+
+
+def test_captured_qk_are_named_by_layer_in_both_layouts(models):
+    unrolled, scanned, params, stacked = models
+    left, right = _images()
+
+    def captured(cfg, p):
+        model = routing.capturing(build_model(cfg))
+        run = jax.jit(lambda p: model.apply({"params": p}, left, right, mutable=["intermediates"]))
+        return routing.captured_qk(run(p)[1]["intermediates"])
+
+    got, want = captured(scanned, stacked), captured(unrolled, params)
+    assert list(got) == list(want) == ["block_03", "block_05", "block_07"]
+    assert _max_rel(got, want) < 1e-5
+
+
+def test_muon_on_stacked_layers_is_muon_per_layer(models):
+    unrolled, scanned, params, stacked = models
+    segments = layout_of(stacked)
+
+    def run(tree, grads_seq):
+        specs = matrix_specs(tree)  # what optax.partition gives Muon: its leaves only
+        muon_only = lambda t: jax.tree.map(
+            lambda s, x: optax.MaskedNode() if s is None else x,
+            specs,
+            t,
+            is_leaf=lambda s: s is None,
+        )
+        tx = scale_by_muon(specs, ns_dtype=jnp.float32)
+        state = tx.init(muon_only(tree))
+        for g in grads_seq:
+            updates, state = jax.jit(tx.update)(muon_only(g), state)
+        return updates, state.mu
+
+    rng = np.random.default_rng(0)
+    grads = [
+        jax.tree.map(lambda x: rng.standard_normal(x.shape).astype(np.float32), params)
+        for _ in range(2)
+    ]
+    u_unrolled, mu_unrolled = run(params, grads)
+    u_stacked, mu_stacked = run(stacked, [stack_layers(g, segments) for g in grads])
+    # Stacked kernels are orthogonalised layer by layer: unstacked, they are
+    # the unrolled updates (a joint NS over the stack would differ).
+    assert _max_rel(unstack_layers(u_stacked), u_unrolled) < 1e-5
+    assert _max_rel(unstack_layers(mu_stacked), mu_unrolled) < 1e-6
