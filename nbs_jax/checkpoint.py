@@ -22,9 +22,11 @@ import flax.linen as nn
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from etils import epath
 
 from nbs_jax.config import ConfigDict, config_from_dict, config_to_dict
 from nbs_jax.errors import CheckpointError
+from nbs_jax.layer_stack import layout_of, relayout
 
 CHECKPOINT_SUBDIR = "checkpoints"
 
@@ -136,9 +138,19 @@ def check_tree_matches(expected: Any, actual: Any, what: str) -> None:
         raise CheckpointError("\n".join(lines))
 
 
+def saved_tree(item: str | Path) -> Any:
+    """The nested metadata tree of a saved pytree item (names, shapes, dtypes),
+    read without restoring any array."""
+    try:
+        return ocp.PyTreeCheckpointHandler().metadata(epath.Path(item)).tree
+    except Exception as e:  # orbax raises many types for a missing/corrupt item
+        raise CheckpointError(f"cannot read the parameter metadata of {item}: {e}") from e
+
+
 def load_checkpoint(path: str | Path, config: ConfigDict | None = None) -> tuple[ConfigDict, Any]:
     """Restores (config, params) as host numpy arrays; validates them against
-    the model that the (saved or given) config builds."""
+    the model that the (saved or given) config builds, after moving them to
+    that model's layer layout (scanned or unrolled, `nbs_jax.layer_stack`)."""
     from nbs_jax.model import abstract_params  # model imports config; avoid a cycle
 
     root, step = find_checkpoint(path)
@@ -149,5 +161,6 @@ def load_checkpoint(path: str | Path, config: ConfigDict | None = None) -> tuple
     except Exception as e:
         raise CheckpointError(f"cannot restore params from {root / str(step)}: {e}") from e
     params = jax.tree.map(np.asarray, restored["params"])
+    params = relayout(params, layout_of(params), layout_of(expected))
     check_tree_matches(expected, params, f"checkpoint {root / str(step)}")
     return config, params

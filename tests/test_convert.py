@@ -417,6 +417,28 @@ def test_encoder_checkpoint_roundtrip(hf_reg, tmp_path):
         load_encoder_checkpoint(tmp_path, hf_config("model.pos_grid=148"))
 
 
+def test_scanned_config_gets_stacked_layers(hf_reg, tmp_path):
+    """For `model.scan_layers` the converter stacks the layers; they run the same,
+    and the checkpoint loads into either layout."""
+    from nbs_jax.layer_stack import layout_of, stack_layers
+    from nbs_jax.model import build_encoder
+
+    reference, path, unrolled = hf_reg
+    config = hf_config("model.scan_layers=true")
+    scanned = convert_dinov2(load_torch_state(path), config)
+    segments = build_encoder(config.model).segments()
+    assert layout_of(scanned) == segments and len(segments) == 2  # layers 0 and 1 are outputs
+    stacked = stack_layers(unrolled, segments)
+    for (kp, a), (_, b) in zip(flat(scanned), flat(stacked), strict=True):
+        np.testing.assert_array_equal(a, b, err_msg=kp)
+    assert max_diff(scanned, config, reference, SIZES[1]) < TOL
+
+    save_encoder_checkpoint(tmp_path, scanned, config, source=str(path), fmt="hf")
+    _, as_unrolled = load_encoder_checkpoint(tmp_path, hf_config())
+    for (kp, a), (_, b) in zip(flat(as_unrolled), flat(unrolled), strict=True):
+        np.testing.assert_array_equal(a, b, err_msg=kp)
+
+
 def test_load_encoder_checkpoint_reads_full_nbs_checkpoints(hf_reg, tmp_path):
     """A training checkpoint holds encoder and decoder; only the encoder is read."""
     from nbs_jax.checkpoint import save_checkpoint

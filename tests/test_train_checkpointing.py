@@ -8,16 +8,24 @@ from helpers import TINY_MODEL, random_params
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from nbs_jax.checkpoint import save_checkpoint
+from nbs_jax.checkpoint import load_checkpoint, save_checkpoint
 from nbs_jax.config import load_config
 from nbs_jax.data.pipeline import build_train_iterator
 from nbs_jax.errors import CheckpointError, ConfigError
+from nbs_jax.layer_stack import layout_of, stack_layers, unstack_layers
 from nbs_jax.model import build_model
+from nbs_jax.optim import build_optimizer
 from nbs_jax.pos_embed import upsample_grid
 from nbs_jax.train import init_from, partitioning
 from nbs_jax.train import mesh as mesh_lib
 from nbs_jax.train.checkpointing import TrainCheckpointer
-from nbs_jax.train.state import TrainState, abstract_params, param_logical_axes
+from nbs_jax.train.state import (
+    TrainState,
+    abstract_params,
+    create_train_state,
+    param_logical_axes,
+    state_shardings,
+)
 
 DATA = [
     "resolution=(28,56)",
@@ -172,3 +180,103 @@ def test_param_logical_axes_are_the_models_names():
     axes = param_logical_axes(build_model(config), config)
     assert axes["encoder"]["block_00"]["attn"]["query"]["kernel"] == P("embed", "heads", "head_dim")
     assert axes["decoder"]["head_conv1"]["kernel"] == P(None, None, "conv_in", "conv_out")
+
+
+# Depth 8, outputs (1, 2, 3, 7): scanned, segments of 2 x (L,) ... 2 x (L, G).
+DEEP = ("model.depth=8", "model.decoder.layers=(1,2,3,7)")
+SCANNED = (*DEEP, "model.scan_layers=true")
+
+
+def _assert_trees_equal(got, want):
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+class _Run:
+    """A training setup on an FSDP mesh (fsdp=2 x data=4): model, optimizer, shardings."""
+
+    def __init__(self, *overrides):
+        self.config = _config("mesh.fsdp=2", "mesh.data=4", *overrides)
+        c = self.config
+        self.model = build_model(c)
+        mesh = mesh_lib.make_mesh(c.mesh)
+        rules = partitioning.logical_rules(c.mesh, mesh)
+        self.tx, _ = build_optimizer(c, abstract_params(self.model, c))
+        self.abstract, self.shardings = state_shardings(self.model, c, self.tx, mesh, rules)
+
+    def random_state(self, seed=0):
+        """A fresh state whose optimizer moments are random too, not zeros."""
+        state = create_train_state(self.model, self.config, self.tx, self.shardings)
+        rng = np.random.default_rng(seed)
+        noise = lambda x: jax.device_put(
+            rng.standard_normal(x.shape).astype(x.dtype), x.sharding
+        ) if jnp.issubdtype(x.dtype, jnp.floating) else x  # fmt: skip
+        return state.replace(opt_state=jax.tree.map(noise, state.opt_state))
+
+    def save(self, workdir, state):
+        ckpt = TrainCheckpointer(workdir, self.config)
+        ckpt.save(state, build_train_iterator(self.config), self.config, {})
+        ckpt.close()
+
+    def restore(self, workdir):
+        ckpt = TrainCheckpointer(workdir, self.config)
+        restored, _ = ckpt.restore(
+            ckpt.latest_step(), self.abstract, self.shardings, build_train_iterator(self.config)
+        )
+        ckpt.close()
+        return restored
+
+
+def test_a_scanned_checkpoint_restores_unrolled_and_back(tmp_path):
+    scanned, unrolled = _Run(*SCANNED), _Run(*DEEP)
+    state = scanned.random_state()
+    scanned.save(tmp_path / "scanned", state)
+    host = jax.device_get(state)
+
+    as_unrolled = unrolled.restore(tmp_path / "scanned")
+    assert layout_of(as_unrolled.params) is None
+    _assert_trees_equal(jax.device_get(as_unrolled.params), unstack_layers(host.params))
+    _assert_trees_equal(jax.device_get(as_unrolled.opt_state), unstack_layers(host.opt_state))
+    # Laid out as the unrolled run wants, e.g. FSDP over 'embed'.
+    query = as_unrolled.params["encoder"]["block_05"]["attn"]["query"]["kernel"]
+    assert (
+        query.sharding
+        == unrolled.shardings.params["encoder"]["block_05"]["attn"]["query"]["kernel"]
+    )
+    assert query.sharding.spec == P("fsdp", None, None)
+
+    unrolled.save(tmp_path / "unrolled", as_unrolled)
+    back = scanned.restore(tmp_path / "unrolled")
+    _assert_trees_equal(jax.device_get(back), host)
+    stack = back.params["encoder"]["blocks_04_07"]["unit_1"]["attn"]["query"]["kernel"]
+    assert stack.shape[0] == 2 and stack.sharding.spec == P(None, "fsdp", None, None)
+
+    # The inference loader converts too.
+    _, params = load_checkpoint(tmp_path / "scanned", unrolled.config)
+    _assert_trees_equal(params, unstack_layers(host.params))
+
+
+def test_init_from_moves_layers_between_layouts(tmp_path):
+    unrolled_config, scanned_config = _config(*DEEP), _config(*SCANNED)
+    saved = random_params(unrolled_config, seed=4)
+    segments = build_model(scanned_config).encoder.segments()
+    save_checkpoint(tmp_path / "u", 1, {"encoder": saved["encoder"]}, unrolled_config)
+    save_checkpoint(tmp_path / "s", 2, stack_layers(saved, segments), scanned_config)
+
+    # A converted (unrolled) encoder into a scanned model.
+    target = _Target(*SCANNED)
+    source = target.load(checkpoint=str(tmp_path / "u"), parts=("encoder",))
+    assert "layers moved from the unrolled to the scanned layout" in source.describe()
+    params = jax.jit(init_from.merge_fn(source))(_fresh(target), source.loaded)
+    _assert_trees_equal(params["encoder"], stack_layers(saved, segments)["encoder"])
+    assert (np.asarray(params["decoder"]["head_conv1"]["kernel"]) == -1).all()  # stays fresh
+
+    # A whole scanned model into an unrolled one.
+    target = _Target(*DEEP)
+    source = target.load(checkpoint=str(tmp_path / "s"))
+    _assert_trees_equal(jax.jit(init_from.merge_fn(source))(_fresh(target), source.loaded), saved)
+
+    # Stacking needs every layer of a stack.
+    with pytest.raises(CheckpointError, match="select only some of the encoder's layers"):
+        _Target(*SCANNED).load(checkpoint=str(tmp_path / "u"), parts=("encoder/block_00",))

@@ -84,6 +84,7 @@ from nbs_jax.checkpoint import (
 )
 from nbs_jax.config import ConfigDict
 from nbs_jax.errors import CheckpointError
+from nbs_jax.layer_stack import layout_of, relayout, stack_layers, unstack_layers
 from nbs_jax.model import build_encoder
 from nbs_jax.pos_embed import upsample_grid
 
@@ -406,9 +407,11 @@ def _natural_key(key: str) -> list:
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", key)]
 
 
-def encoder_param_shapes(config: ConfigDict) -> dict:
-    """The encoder parameter tree of a config as ShapeDtypeStructs (nothing allocated)."""
-    encoder = build_encoder(config.model, dtype=jnp.float32)
+def encoder_param_shapes(config: ConfigDict, **overrides: Any) -> dict:
+    """The encoder parameter tree of a config as ShapeDtypeStructs (nothing
+    allocated), in its layer layout unless `overrides` (Encoder fields) say
+    otherwise."""
+    encoder = build_encoder(config.model, dtype=jnp.float32, **overrides)
     views = 2 if config.model.view_embedding else 1
     p = config.model.patch_size
     images = jnp.zeros((1, views, p, p, 3), jnp.float32)
@@ -442,11 +445,13 @@ def convert_dinov2(
 
     `fmt` overrides the detected layout (one of FORMATS). Raises a
     CheckpointError naming missing keys, unused keys and shape mismatches.
+    The tensors are mapped layer by layer; for a scanned encoder
+    (`model.scan_layers`) the layers are then stacked into its segments.
     """
     state = normalise_keys(state)
     source = inspect_dinov2(state, fmt)
     _check_supported(state, source, name)
-    expected = encoder_param_shapes(config)
+    expected = encoder_param_shapes(config, scan_layers=False)
     reader = _Reader(state)
     params = _map_tensors(reader, source, expected)
 
@@ -456,6 +461,8 @@ def convert_dinov2(
     if "view_embed" in expected:
         params["view_embed"] = _fresh_view_embed(config)
     check_tree_matches(expected, params, f"the conversion of {name}")
+    if config.model.get("scan_layers", False):
+        params = stack_layers(params, build_encoder(config.model).segments())
     return params
 
 
@@ -674,9 +681,11 @@ def run_dinov2(
     attention="blocked") say otherwise.
     """
     layers = tuple(int(i) for i in layers)
+    # Unrolled, whatever the config says: any layer may be asked for, while a
+    # scanned encoder returns only its segments' last layers.
     kwargs = {"view_embedding": False, "dtype": jnp.float32, "remat": False, **overrides}
-    encoder = build_encoder(config.model, **kwargs)
-    params = {k: v for k, v in params.items() if k != "view_embed"}
+    encoder = build_encoder(config.model, **{"scan_layers": False, **kwargs})
+    params = {k: v for k, v in unstack_layers(dict(params)).items() if k != "view_embed"}
 
     @jax.jit
     def forward(p, x):
@@ -721,7 +730,7 @@ def load_encoder_checkpoint(
     if not isinstance(params, Mapping) or "encoder" not in params:
         raise CheckpointError(f"checkpoint {root / str(step)} has no 'encoder' parameters")
     encoder = jax.tree.map(np.asarray, dict(params["encoder"]))
-    check_tree_matches(
-        encoder_param_shapes(config), encoder, f"encoder of checkpoint {root / str(step)}"
-    )
+    expected = encoder_param_shapes(config)
+    encoder = relayout(encoder, layout_of(encoder), layout_of(expected))  # scanned or not
+    check_tree_matches(expected, encoder, f"encoder of checkpoint {root / str(step)}")
     return config, encoder

@@ -15,7 +15,10 @@ saved step. `checkpoint.every` is the save interval (the loop also saves at the 
 and on preemption) and `checkpoint.keep`
 the number of saves kept. Restoring takes the *current* run's shardings as
 the target, so a checkpoint written on one mesh restores onto another
-(orbax reads each shard it needs). A multi-host run needs a filesystem that
+(orbax reads each shard it needs). A checkpoint saved with the other layer
+layout (`model.scan_layers`, detected from the saved parameter names)
+restores in its own layout and is stacked or unstacked on the devices, so
+a run can switch layouts on resume. A multi-host run needs a filesystem that
 all hosts share (e.g. GCS or NFS).
 """
 
@@ -30,10 +33,12 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.sharding import NamedSharding, PartitionSpec
 
-from nbs_jax.checkpoint import CHECKPOINT_SUBDIR, manager
+from nbs_jax.checkpoint import CHECKPOINT_SUBDIR, manager, saved_tree
 from nbs_jax.config import ConfigDict, config_to_dict
 from nbs_jax.data.pipeline import restore_args, save_args
 from nbs_jax.errors import CheckpointError, ConfigError
+from nbs_jax.layer_stack import layout_of, relayout
+from nbs_jax.train import distributed
 from nbs_jax.train.state import TrainState, with_shardings
 
 TRAIN_ITEMS = ("params", "opt_state", "data", "config", "meta")
@@ -115,7 +120,10 @@ class TrainCheckpointer:
                 f"{directory} is not a training checkpoint (no {', '.join(absent)}); to start a "
                 "new run from its parameters use init_from.checkpoint with a fresh workdir"
             )
-        target = with_shardings(abstract, shardings)
+        # A checkpoint of the other layer layout (model.scan_layers) restores in
+        # its own layout, sharded as the current one would be, then converts.
+        layouts = (layout_of(saved_tree(directory / "params")), layout_of(abstract.params))
+        target = relayout(with_shardings(abstract, shardings), layouts[1], layouts[0])
         try:
             restored = self.manager.restore(
                 step,
@@ -131,11 +139,19 @@ class TrainCheckpointer:
         except Exception as e:  # orbax raises many types for a missing/corrupt or mismatched item
             raise CheckpointError(f"cannot restore the training state from {directory}: {e}") from e
         meta = dict(restored["meta"])
+        params, opt_state = restored["params"], restored["opt_state"]
+        if layouts[0] != layouts[1]:
+            convert = jax.jit(
+                lambda tree: relayout(tree, *layouts),
+                out_shardings=(shardings.params, shardings.opt_state),
+            )
+            with jax.set_mesh(shardings.step.mesh):
+                params, opt_state = distributed.in_step(convert)((params, opt_state))
         replicated = NamedSharding(shardings.step.mesh, PartitionSpec())
         state = TrainState(
             step=_replicated(np.asarray(meta["step"], np.int32), replicated),
-            params=restored["params"],
-            opt_state=restored["opt_state"],
+            params=params,
+            opt_state=opt_state,
             rng=_replicated(np.asarray(meta["rng"], np.uint32), replicated),
         )
         return state, meta

@@ -14,7 +14,9 @@ The selected parameters are restored straight into the shardings of the new
 run (orbax partial restore), then merged into the fresh parameters inside the
 jitted init: no host holds the whole model. Resampling is the antialiased
 bicubic of `nbs_jax.pos_embed` (`resample_grid`, which `upsample_grid` wraps),
-done on the device arrays.
+done on the device arrays. A checkpoint of the other layer layout (scanned
+or unrolled, `model.scan_layers`) is matched and restored in its own layout,
+and its layers are stacked or unstacked in that same jitted init.
 """
 
 from __future__ import annotations
@@ -27,12 +29,12 @@ from typing import Any
 import flax.traverse_util as traverse_util
 import jax
 import orbax.checkpoint as ocp
-from etils import epath
 from jax.sharding import NamedSharding
 
-from nbs_jax.checkpoint import find_checkpoint
+from nbs_jax.checkpoint import find_checkpoint, saved_tree
 from nbs_jax.config import ConfigDict
 from nbs_jax.errors import CheckpointError, ConfigError
+from nbs_jax.layer_stack import Layout, layout_of, relayout
 from nbs_jax.pos_embed import resample_grid
 
 POS_EMBED = "encoder/pos_embed"
@@ -47,6 +49,8 @@ class InitSource:
     step: int
     loaded: dict[str, jax.Array]  # flat: 'encoder/block_00/attn/query/kernel' -> array
     resampled: tuple[str, ...]  # paths whose grid is resampled in `merge`
+    # (checkpoint's, model's) layer layout, nbs_jax.layer_stack; `merge` converts.
+    layouts: tuple[Layout, Layout] = (None, None)
 
     def describe(self) -> str:
         tops = sorted({p.split("/")[0] for p in self.loaded})
@@ -55,7 +59,14 @@ class InitSource:
         if self.resampled:
             shape = self.loaded[self.resampled[0]].shape
             text += f"; {self.resampled[0]} resampled from {shape[0]}x{shape[1]}"
+        if self.layouts[0] != self.layouts[1]:
+            src, dst = (_layout_name(x) for x in self.layouts)
+            text += f"; layers moved from the {src} to the {dst} layout"
         return text
+
+
+def _layout_name(layout: Layout) -> str:
+    return "unrolled" if layout is None else "scanned"
 
 
 def _flat(tree: Any) -> dict[str, Any]:
@@ -101,13 +112,14 @@ def load(config: ConfigDict, abstract_params: Any, param_shardings: Any) -> Init
     prefixes = _prefixes(c.parts)
     root, step = find_checkpoint(c.checkpoint)
     item = root / str(step) / "params"
-    try:
-        saved = _flat(ocp.PyTreeCheckpointHandler().metadata(epath.Path(item)).tree)
-    except Exception as e:  # orbax raises many types for a missing/corrupt item
-        raise CheckpointError(f"cannot read the parameter metadata of {item}: {e}") from e
+    saved_nested = saved_tree(item)
+    saved = _flat(saved_nested)
 
-    target = _flat(abstract_params)
-    shardings = _flat(param_shardings)
+    # Matched and restored in the checkpoint's layer layout; `merge` moves the
+    # loaded arrays to the model's inside the jitted init.
+    layouts = (layout_of(saved_nested), layout_of(abstract_params))
+    target = _flat(relayout(abstract_params, layouts[1], layouts[0]))
+    shardings = _flat(relayout(param_shardings, layouts[1], layouts[0]))
     if prefixes is not None:
         for p in prefixes:
             if not any(_matches(path, (p,)) for path in target):
@@ -142,6 +154,18 @@ def load(config: ConfigDict, abstract_params: Any, param_shardings: Any) -> Init
             lines.append("  (init_from.pos_embed='resample' resamples the PE grid)")
         raise CheckpointError("\n".join(lines))
 
+    if layouts[0] != layouts[1]:
+        try:  # a layout change moves whole stacks: parts must not split one
+            relayout(traverse_util.unflatten_dict({p: target[p] for p in wanted}, sep="/"),
+                     *layouts)  # fmt: skip
+        except ValueError as e:
+            names = [_layout_name(x) for x in layouts]
+            raise CheckpointError(
+                f"init_from.parts {c.parts!r} select only some of the encoder's layers, which "
+                f"cannot move from the checkpoint's {names[0]} layout to the model's "
+                f"{names[1]} one ({e}); select the whole encoder, e.g. ('encoder',)"
+            ) from e
+
     restore_target = {
         path: jax.ShapeDtypeStruct(
             tuple(saved[path].shape),
@@ -162,7 +186,7 @@ def load(config: ConfigDict, abstract_params: Any, param_shardings: Any) -> Init
         )
     except Exception as e:
         raise CheckpointError(f"cannot restore parameters from {item}: {e}") from e
-    return InitSource(root, step, _flat(restored), tuple(resampled))
+    return InitSource(root, step, _flat(restored), tuple(resampled), layouts)
 
 
 def _sharding(target: NamedSharding, shape: tuple[int, ...]) -> NamedSharding:
@@ -184,7 +208,8 @@ def merge_fn(source: InitSource) -> Callable[[Any, dict[str, jax.Array]], Any]:
 
     def merge(params: Any, loaded: dict[str, jax.Array]) -> Any:
         flat = _flat(params)
-        for path, value in loaded.items():
+        nested = traverse_util.unflatten_dict(loaded, sep="/")
+        for path, value in _flat(relayout(nested, *source.layouts)).items():
             if path in source.resampled:
                 h, w = flat[path].shape[:2]
                 value = resample_grid(value, (h, w))
