@@ -1,0 +1,196 @@
+"""Compile time of the forward and the train step, unrolled vs scanned layers.
+
+    python benchmarks/compile_time.py                   # NBS-L at 966x546 (the issue-15 figure)
+    python benchmarks/compile_time.py --size test       # a tiny model, seconds: checks the script
+    python benchmarks/compile_time.py --set model.remat=true --set model.attention=blocked
+
+For `model.scan_layers` off and on, each in a fresh process (no compilation
+cache, so neither run profits from the other), this lowers and compiles
+
+- the forward, `model.apply` on one stereo pair, and
+- the train step of `nbs_jax.train.step` (loss, gradients, Muon-AdamW,
+  clipping) at batch 1 on one device,
+
+from abstract inputs only (ShapeDtypeStructs from `jax.eval_shape`): no
+parameter is allocated, nothing runs, so ViT-L needs no more memory than its
+compilation. Lowering (tracing to StableHLO) and XLA compilation are timed
+apart, and `compiled.memory_analysis()` gives the temporaries XLA allocates.
+The table compares the two layouts; the last line is JSON. Compile times are
+only comparable on an otherwise idle machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+GB = 1024**3
+
+# size -> (config, overrides, default resolution HxW)
+SIZES = {
+    "L": ("nbs_vitl_966x546", [], "546x966"),
+    "B": ("nbs_base", [], "546x966"),
+    "S": ("nbs_small", [], "546x966"),
+    # Width 32, depth 8 with the decoder at (1, 2, 3, 7): scanned as 2 x (L,),
+    # 1 x (L,), 1 x (G,) and 2 x (L, G), so both unit periods are compiled.
+    "test": (
+        "nbs_tiny",
+        [
+            "model.size=test",
+            "model.depth=8",
+            "model.decoder.layers=(1,2,3,7)",
+            "model.pos_grid=8",
+            "model.decoder.features=16",
+            "model.decoder.out_channels=(8,16,16,32)",
+        ],
+        "56x98",
+    ),
+}
+
+
+def _timed(fn):
+    t = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t
+
+
+def _temp_bytes(compiled) -> int | None:
+    analysis = compiled.memory_analysis()
+    return None if analysis is None else int(analysis.temp_size_in_bytes)
+
+
+def child(args: argparse.Namespace) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from nbs_jax.config import load_config, parse_resolution
+    from nbs_jax.model import build_model
+    from nbs_jax.optim import build_optimizer
+    from nbs_jax.train import mesh as mesh_lib
+    from nbs_jax.train import partitioning
+    from nbs_jax.train.state import abstract_params, state_shardings
+    from nbs_jax.train.step import make_train_step
+
+    name, size_overrides, default_resolution = SIZES[args.size]
+    h, w = parse_resolution(args.resolution or default_resolution)
+    overrides = [
+        *size_overrides,
+        f"resolution=({h},{w})",
+        "train.batch_size=1",
+        "train.microbatches=1",
+        "mesh.data=1",
+        *args.set,
+        f"model.scan_layers={args.scan}",  # last: the one thing the two runs differ in
+    ]
+    config = load_config(name, overrides)
+    model = build_model(config)
+    mesh = mesh_lib.make_mesh(config.mesh, jax.devices()[:1])
+    rules = partitioning.logical_rules(config.mesh, mesh)
+    row = {"scan_layers": args.scan}
+    if args.scan:
+        row["segments"] = [f"{s.name}: {s.repeats} x {s.period}" for s in model.encoder.segments()]
+
+    params = abstract_params(model, config)
+    image = jax.ShapeDtypeStruct((1, h, w, 3), jnp.float32)
+    forward = jax.jit(lambda p, left, right: model.apply({"params": p}, left, right))
+    lowered, row["forward_lower_s"] = _timed(lambda: forward.lower(params, image, image))
+    compiled, row["forward_compile_s"] = _timed(lowered.compile)
+    row["forward_temp_bytes"] = _temp_bytes(compiled)
+
+    tx, schedules = build_optimizer(config, params)
+    abstract, shardings = state_shardings(model, config, tx, mesh, rules)
+    step = make_train_step(model, config, tx, schedules, mesh, rules, shardings)
+    batch = {
+        "left": jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8),
+        "right": jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8),
+        "disparity": jax.ShapeDtypeStruct((1, h, w), jnp.float32),
+        "valid": jax.ShapeDtypeStruct((1, h, w), jnp.bool_),
+    }
+    with jax.set_mesh(mesh):
+        lowered, row["step_lower_s"] = _timed(lambda: step.jitted.lower(abstract, batch))
+        compiled, row["step_compile_s"] = _timed(lowered.compile)
+    row["step_temp_bytes"] = _temp_bytes(compiled)
+    row["backend"] = f"jax {jax.__version__}, {jax.devices()[0].device_kind}"
+    row["config"] = {
+        "name": name,
+        "resolution": [h, w],
+        "remat": bool(config.model.remat),
+        "remat_policy": config.model.remat_policy,
+        "attention": config.model.attention,
+        "dtype": config.model.dtype,
+    }
+    return row
+
+
+def _run_child(args: argparse.Namespace, scan: bool) -> dict:
+    cmd = [sys.executable, os.path.abspath(__file__), "--child", "--size", args.size]
+    cmd += ["--scan", str(scan).lower()]
+    if args.resolution:
+        cmd += ["--resolution", args.resolution]
+    for item in args.set:
+        cmd += ["--set", item]
+    # No persistent compilation cache: the second layout must not reuse anything.
+    env = {**os.environ, "JAX_ENABLE_COMPILATION_CACHE": "false"}
+    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _gib(n: int | None) -> str:
+    return "     n/a" if n is None else f"{n / GB:8.2f}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--size", choices=sorted(SIZES), default="L")
+    parser.add_argument("--resolution", default=None, help="HxW (default: 546x966; test 56x98)")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="config override"
+    )
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--scan", choices=("true", "false"), default="false", help=argparse.SUPPRESS
+    )
+    args = parser.parse_args()
+
+    if args.child:
+        args.scan = args.scan == "true"
+        print(json.dumps(child(args)))
+        return
+
+    rows = [_run_child(args, scan) for scan in (False, True)]
+    c = rows[0]["config"]
+    h, w = c["resolution"]
+    print(
+        f"{c['name']} (size {args.size}) at {w}x{h}, batch 1, {c['dtype']}, attention "
+        f"{c['attention']}, remat {c['remat']} ({c['remat_policy']}); {rows[0]['backend']}"
+    )
+    print(f"scanned segments: {', '.join(rows[1]['segments'])}")
+    print(f"{'':12}|{'forward':^30}|{'train step':^30}")
+    print(f"{'scan_layers':12}|" + f"{'lower s':>9} {'compile s':>10} {'temp GiB':>9}|" * 2)
+    for r in rows:
+        print(
+            f"{'on' if r['scan_layers'] else 'off':12}|"
+            f"{r['forward_lower_s']:9.2f} {r['forward_compile_s']:10.2f} "
+            f"{_gib(r['forward_temp_bytes']):>9}|"
+            f"{r['step_lower_s']:9.2f} {r['step_compile_s']:10.2f} {_gib(r['step_temp_bytes']):>9}|"
+        )
+    off, on = rows
+
+    def ratio(key: str) -> float:
+        return (off[f"{key}_lower_s"] + off[f"{key}_compile_s"]) / (
+            on[f"{key}_lower_s"] + on[f"{key}_compile_s"]
+        )
+
+    print(
+        f"lower + compile, unrolled / scanned: forward {ratio('forward'):.2f}x, "
+        f"train step {ratio('step'):.2f}x"
+    )
+    print(json.dumps({"rows": rows}))
+
+
+if __name__ == "__main__":
+    main()
