@@ -50,10 +50,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from nbs_jax.errors import ConfigError
+from nbs_jax.errors import CheckpointError, ConfigError
 
 LAYERS_AXIS = "layers"  # the logical axis of stacked parameters (replicated by default)
 MAX_PERIOD = 2  # local/global alternate: (local, global) is the longest unit needed
+
+
+class LayoutError(CheckpointError, ValueError):
+    """A tree cannot be moved to the requested layer layout (e.g. another depth)."""
+
 
 _BLOCK = re.compile(r"block_(\d+)")
 _STACK = re.compile(r"blocks_(\d+)_(\d+)")
@@ -166,7 +171,7 @@ def _segments_of(encoder: Mapping[str, Any]) -> tuple[Segment, ...]:
         positions = sorted(int(u.group(1)) for k in units if (u := _UNIT.fullmatch(str(k))))
         period = len(positions)
         if positions != list(range(period)) or period == 0 or (last - first + 1) % period:
-            raise ValueError(f"{key}: units {sorted(units)} do not tile layers {first}-{last}")
+            raise LayoutError(f"{key}: units {sorted(units)} do not tile layers {first}-{last}")
         segments.append(Segment(first, period, (last - first + 1) // period))
     return tuple(sorted(segments, key=lambda s: s.start))
 
@@ -211,7 +216,7 @@ def _take(leaf: Any, repeat: int, repeats: int, where: str) -> Any:
     if isinstance(leaf, jax.sharding.Sharding):
         return _stacked_sharding(leaf, stacked=False)
     if len(leaf.shape) == 0 or leaf.shape[0] != repeats:
-        raise ValueError(f"{where}: expected a leading layers axis of {repeats}, got {leaf.shape}")
+        raise LayoutError(f"{where}: expected a leading layers axis of {repeats}, got {leaf.shape}")
     if isinstance(leaf, jax.ShapeDtypeStruct):
         sharding = _stacked_sharding(leaf.sharding, stacked=False)
         return jax.ShapeDtypeStruct(leaf.shape[1:], leaf.dtype, sharding=sharding)
@@ -228,7 +233,7 @@ def stack_layers(tree: Any, segments: Sequence[Segment]) -> Any:
             return node
         layers = sorted(int(m.group(1)) for k in node if (m := _BLOCK.fullmatch(str(k))))
         if layers != list(range(depth)):
-            raise ValueError(
+            raise LayoutError(
                 f"stack_layers: the tree has blocks {layers}, the layout needs 0-{depth - 1}"
             )
         out = {k: v for k, v in node.items() if not _BLOCK.fullmatch(str(k))}
@@ -255,7 +260,7 @@ def unstack_layers(tree: Any, segments: Sequence[Segment] | None = None) -> Any:
             return node
         found = _segments_of(node)
         if segments is not None and tuple(segments) != found:
-            raise ValueError(f"unstack_layers: the tree is laid out as {found}, not {segments}")
+            raise LayoutError(f"unstack_layers: the tree is laid out as {found}, not {segments}")
         out = {k: v for k, v in node.items() if not _STACK.fullmatch(str(k))}
         for seg in found:
             for j in range(seg.period):

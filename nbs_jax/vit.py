@@ -418,7 +418,9 @@ class Block(nn.Module):
 
 class _Unit(nn.Module):
     """One scan step of a segment: `len(pattern)` consecutive blocks, with
-    `pattern[j]` telling whether block j is global. The carry is the tokens."""
+    `pattern[j]` telling whether block j is global. The carry is the tokens.
+    With `remat`, each block is rematerialised on its own, as in the unrolled
+    stack, so both layouts save the same residuals."""
 
     pattern: tuple[bool, ...]
     num_heads: int
@@ -426,6 +428,8 @@ class _Unit(nn.Module):
     attention: str = "xla"
     block_size: int = 256
     layerscale_init: float = 1e-5
+    remat: bool = False
+    remat_policy: str = "nothing_saveable"
     dtype: jnp.dtype = jnp.float32
     options: AttentionOptions = AttentionOptions()
 
@@ -433,8 +437,15 @@ class _Unit(nn.Module):
     def __call__(
         self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None
     ) -> tuple[jax.Array, None]:
+        # prevent_cse=False: inside a scan the forward and the recomputing
+        # backward are separate loops, so CSE cannot merge them anyway.
+        block_cls = (
+            nn.remat(Block, policy=checkpoint_policy(self.remat_policy), prevent_cse=False)
+            if self.remat
+            else Block
+        )
         for j, is_global in enumerate(self.pattern):
-            x = Block(
+            x = block_cls(
                 self.num_heads,
                 self.mlp_dim,
                 is_global=is_global,
@@ -590,16 +601,10 @@ class Encoder(nn.Module):
                 f"layers {inside} lie inside one (its segments end at Encoder.scan_outputs, "
                 "the decoder's layers: model.decoder.layers)"
             )
-        unit = _Unit
-        if self.remat:
-            # prevent_cse=False: the forward scan and the backward one (which
-            # recomputes) are separate loops, so CSE cannot merge them anyway,
-            # and the optimization barrier would only slow the body down.
-            unit = nn.remat(_Unit, policy=checkpoint_policy(self.remat_policy), prevent_cse=False)
         outputs = {}
         for seg in segments:
             stack = nn.scan(
-                unit,
+                _Unit,
                 variable_axes={"params": 0, "intermediates": 0},
                 split_rngs={"params": True},
                 in_axes=(nn.broadcast,),
@@ -613,6 +618,8 @@ class Encoder(nn.Module):
                 attention=self.attention,
                 block_size=self.block_size,
                 layerscale_init=self.layerscale_init,
+                remat=self.remat,
+                remat_policy=self.remat_policy,
                 dtype=self.dtype,
                 options=self.options,
                 name=seg.name,

@@ -243,6 +243,20 @@ def test_scanned_model_equals_unrolled(models, remat):
     assert _max_rel(unstack_layers(g_s), g_u, floor=1e-3) < 1e-5
 
 
+def _remat_policies(jaxpr) -> list:
+    """The policy of every `checkpoint` equation in `jaxpr` and its sub-jaxprs."""
+    found = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name in ("checkpoint", "remat2"):  # jax.checkpoint's primitive
+            found.append(eqn.params["policy"])
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (list, tuple)) else (value,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    found += _remat_policies(inner)
+    return found
+
+
 def test_remat_policies(models):
     _, scanned, _, stacked = models
     left, right = _images()
@@ -252,12 +266,13 @@ def test_remat_policies(models):
                 "model.remat=true", f"model.remat_policy={policy}", f"model.scan_layers={scan}"
             )
             model = build_model(cfg)
-            assert model.encoder.remat_policy == policy
             p = stacked if scan else unstack_layers(stacked)
-            grads = jax.eval_shape(
-                jax.grad(lambda p, m=model: m.apply({"params": p}, left, right).sum()), p
-            )  # traces the rematerialised backward without compiling it
-            assert jax.tree.structure(grads) == jax.tree.structure(p)
+            forward = jax.make_jaxpr(lambda p, m=model: m.apply({"params": p}, left, right))
+            found = _remat_policies(forward(p).jaxpr)
+            # One rematerialised block per layer unrolled, per unit position scanned.
+            bodies = sum(s.period for s in model.encoder.segments()) if scan else cfg.model.depth
+            assert len(found) == bodies, (policy, scan, len(found))
+            assert all(f is REMAT_POLICIES[policy] for f in found), (policy, scan)
     with pytest.raises(ConfigError, match="model.remat_policy must be one of .*dots_saveable"):
         build_model(config("model.remat=true", "model.remat_policy=everything"))
 

@@ -37,7 +37,7 @@ from nbs_jax.checkpoint import CHECKPOINT_SUBDIR, manager, saved_tree
 from nbs_jax.config import ConfigDict, config_to_dict
 from nbs_jax.data.pipeline import restore_args, save_args
 from nbs_jax.errors import CheckpointError, ConfigError
-from nbs_jax.layer_stack import layout_of, relayout
+from nbs_jax.layer_stack import LayoutError, layout_of, relayout
 from nbs_jax.train import distributed
 from nbs_jax.train.state import TrainState, with_shardings
 
@@ -122,8 +122,15 @@ class TrainCheckpointer:
             )
         # A checkpoint of the other layer layout (model.scan_layers) restores in
         # its own layout, sharded as the current one would be, then converts.
-        layouts = (layout_of(saved_tree(directory / "params")), layout_of(abstract.params))
-        target = relayout(with_shardings(abstract, shardings), layouts[1], layouts[0])
+        saved_layout = layout_of(saved_tree(directory / "params"))
+        run_layout = layout_of(abstract.params)
+        try:
+            target = relayout(with_shardings(abstract, shardings), run_layout, saved_layout)
+        except LayoutError as e:
+            raise CheckpointError(
+                f"{directory}: this run's model cannot take the checkpoint's layer layout ({e}); "
+                "was it saved with another model.depth or decoder.layers?"
+            ) from e
         try:
             restored = self.manager.restore(
                 step,
@@ -140,10 +147,11 @@ class TrainCheckpointer:
             raise CheckpointError(f"cannot restore the training state from {directory}: {e}") from e
         meta = dict(restored["meta"])
         params, opt_state = restored["params"], restored["opt_state"]
-        if layouts[0] != layouts[1]:
-            convert = jax.jit(
-                lambda tree: relayout(tree, *layouts),
+        if saved_layout != run_layout:
+            convert = jax.jit(  # donated: one copy of the state at a time
+                lambda tree: relayout(tree, saved_layout, run_layout),
                 out_shardings=(shardings.params, shardings.opt_state),
+                donate_argnums=0,
             )
             with jax.set_mesh(shardings.step.mesh):
                 params, opt_state = distributed.in_step(convert)((params, opt_state))

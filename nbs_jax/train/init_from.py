@@ -34,7 +34,7 @@ from jax.sharding import NamedSharding
 from nbs_jax.checkpoint import find_checkpoint, saved_tree
 from nbs_jax.config import ConfigDict
 from nbs_jax.errors import CheckpointError, ConfigError
-from nbs_jax.layer_stack import Layout, layout_of, relayout
+from nbs_jax.layer_stack import Layout, LayoutError, layout_of, relayout
 from nbs_jax.pos_embed import resample_grid
 
 POS_EMBED = "encoder/pos_embed"
@@ -117,9 +117,15 @@ def load(config: ConfigDict, abstract_params: Any, param_shardings: Any) -> Init
 
     # Matched and restored in the checkpoint's layer layout; `merge` moves the
     # loaded arrays to the model's inside the jitted init.
-    layouts = (layout_of(saved_nested), layout_of(abstract_params))
-    target = _flat(relayout(abstract_params, layouts[1], layouts[0]))
-    shardings = _flat(relayout(param_shardings, layouts[1], layouts[0]))
+    saved_layout, run_layout = layout_of(saved_nested), layout_of(abstract_params)
+    try:
+        target = _flat(relayout(abstract_params, run_layout, saved_layout))
+        shardings = _flat(relayout(param_shardings, run_layout, saved_layout))
+    except LayoutError as e:
+        raise CheckpointError(
+            f"init_from {item}: the model's layers cannot take the checkpoint's layout ({e}); "
+            "was it saved by a model of another depth or decoder layers?"
+        ) from e
     if prefixes is not None:
         for p in prefixes:
             if not any(_matches(path, (p,)) for path in target):
@@ -154,11 +160,12 @@ def load(config: ConfigDict, abstract_params: Any, param_shardings: Any) -> Init
             lines.append("  (init_from.pos_embed='resample' resamples the PE grid)")
         raise CheckpointError("\n".join(lines))
 
-    if layouts[0] != layouts[1]:
+    layouts = (saved_layout, run_layout)
+    if saved_layout != run_layout:
         try:  # a layout change moves whole stacks: parts must not split one
-            relayout(traverse_util.unflatten_dict({p: target[p] for p in wanted}, sep="/"),
-                     *layouts)  # fmt: skip
-        except ValueError as e:
+            chosen = traverse_util.unflatten_dict({p: target[p] for p in wanted}, sep="/")
+            relayout(chosen, saved_layout, run_layout)
+        except LayoutError as e:
             names = [_layout_name(x) for x in layouts]
             raise CheckpointError(
                 f"init_from.parts {c.parts!r} select only some of the encoder's layers, which "
