@@ -4,8 +4,10 @@
     python benchmarks/train_memory.py --resolutions 1932x1330 --devices 1
     python benchmarks/train_memory.py --set model.scan_layers=true --set model.remat=true
 
-Nothing runs: each case lowers and compiles the real train step of
-`nbs_jax.train.step` (loss, Muon-AdamW, clipping, donation) for abstract
+Sizes that are no multiple of the 14-px patch are padded up to one (3840x2160
+runs as 3850x2170), as `nbs_jax.data.sizing` pads an input. Nothing runs:
+each case lowers and compiles the real train step of `nbs_jax.train.step`
+(loss, Muon-AdamW, clipping, donation) for abstract
 inputs and reads XLA's `memory_analysis()` of the compiled, partitioned
 program, i.e. per device. Peak = arguments + outputs + temporaries - donated
 aliases, so params, grads and optimizer state are included.
@@ -42,7 +44,12 @@ def child(args: argparse.Namespace) -> None:
     import jax
     from train_step import Case
 
-    w, h = _wh(args.resolution)
+    from nbs_jax.config import load_config
+
+    # Sizes that are no multiple of the patch (2872x1984, 3840x2160) are padded
+    # up to one, as nbs_jax.data.sizing pads an input image.
+    p = int(load_config(args.config, args.set).model.patch_size)
+    w, h = (-(-v // p) * p for v in _wh(args.resolution))
     devices = args.devices
     overrides = [f"resolution=({h},{w})", f"train.batch_size={devices}", *args.set]
     t0 = time.perf_counter()
@@ -58,6 +65,7 @@ def child(args: argparse.Namespace) -> None:
     )
     row = {
         "resolution": args.resolution,
+        "padded_to": f"{w}x{h}",
         "devices": devices,
         "mesh": dict(case.mesh.shape),
         "backend": jax.devices()[0].platform,

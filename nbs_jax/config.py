@@ -109,6 +109,10 @@ def base_config() -> ConfigDict:
     c.loss.attention_aux = ConfigDict()
     c.loss.attention_aux.weight = 0.0  # 0 = off
     c.loss.attention_aux.decay_steps = 0
+    # What the weight decays to (and then keeps). A floor keeps the taught head
+    # routing after the decay; try it when a from-scratch model's aux
+    # cross-entropy climbs back once the weight reaches 0.
+    c.loss.attention_aux.final_weight = 0.0
     c.loss.attention_aux.head = 0
 
     # Read by nbs_jax.optim.build_optimizer.

@@ -153,9 +153,10 @@ def captured_qk(intermediates: Mapping[str, Any]) -> dict[str, tuple[jax.Array, 
 
 
 def aux_weight(config_aux: Any, step: jax.Array) -> jax.Array:
-    """`weight`, decayed linearly to 0 over `decay_steps` (0: constant)."""
+    """`weight`, decayed linearly to `final_weight` over `decay_steps` (0: constant)."""
     weight = jnp.asarray(float(config_aux.weight), jnp.float32)
     if int(config_aux.decay_steps) <= 0:
         return weight
+    final = float(config_aux.get("final_weight", 0.0))
     frac = jnp.clip(1 - step.astype(jnp.float32) / float(config_aux.decay_steps), 0.0, 1.0)
-    return weight * frac
+    return final + (weight - final) * frac

@@ -88,6 +88,9 @@ def test_aux_weight_decays_linearly_to_zero():
     np.testing.assert_allclose(got, [2.0, 1.0, 0.0, 0.0])
     constant = ConfigDict({"weight": 0.5, "decay_steps": 0, "head": 0})
     assert float(routing.aux_weight(constant, jnp.asarray(10**6))) == 0.5
+    floor = ConfigDict({"weight": 2.0, "decay_steps": 100, "head": 0, "final_weight": 0.2})
+    got = [float(routing.aux_weight(floor, jnp.asarray(s))) for s in (0, 50, 100, 500)]
+    np.testing.assert_allclose(got, [2.0, 1.1, 0.2, 0.2])
 
 
 @pytest.mark.parametrize("weight", [0.0, 1.0])
