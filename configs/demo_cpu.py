@@ -64,8 +64,16 @@ constant 2.70 px, StereoSGBM 1.07 px):
 - aux decay over 300 steps, LR 1.5e-3: 1.60 (run c);
 - the same with crops at the renderer's native scale: the pipeline used to
   render at exactly 64x128 and upscale every sample by >= 1/16 to make room
-  for its crop, so training never saw the held-out pairs' scale; the
-  README gives this run's figure.
+  for its crop, so training never saw the held-out pairs' scale: 1.66
+  (0.615 x the constant predictor), the default;
+- the default with `--minutes 60` (7200 steps): 0.74, below SGBM; the
+  training L1 only drops sharply after step ~2700, past this plan's 1800;
+- batch 4 for 3600 steps (more updates, same samples): 2.24 at step 1200
+  against 1.96 at the same number of samples, and 0.27 s a step (not half
+  of batch 8's 0.42 s); stopped, not kept;
+- `loss.attention_aux.final_weight=0.1` (a floor that keeps the taught head
+  routing: its cross-entropy stays ~1.15 instead of climbing to ~2.5): 1.59,
+  within the spread of two runs of one config (1.60 and 1.66), so not kept.
 
 The `demo` section is read by `nbs_jax.demo` only: `minutes` is the budget the
 step count above was sized for (on 2 CPU cores). `--minutes M` rescales every

@@ -416,6 +416,15 @@ class Block(nn.Module):
         return nn.with_logical_constraint(x, ("batch", "view", "length", "embed"))
 
 
+def block_class(remat: bool, policy: str, in_scan: bool) -> type[nn.Module]:
+    """`Block`, rematerialised under `policy` when `remat`."""
+    if not remat:
+        return Block
+    # Inside a scan the forward and the recomputing backward are separate
+    # loops, so CSE cannot merge them and the barrier would only cost time.
+    return nn.remat(Block, policy=checkpoint_policy(policy), prevent_cse=not in_scan)
+
+
 class _Unit(nn.Module):
     """One scan step of a segment: `len(pattern)` consecutive blocks, with
     `pattern[j]` telling whether block j is global. The carry is the tokens.
@@ -437,13 +446,7 @@ class _Unit(nn.Module):
     def __call__(
         self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None
     ) -> tuple[jax.Array, None]:
-        # prevent_cse=False: inside a scan the forward and the recomputing
-        # backward are separate loops, so CSE cannot merge them anyway.
-        block_cls = (
-            nn.remat(Block, policy=checkpoint_policy(self.remat_policy), prevent_cse=False)
-            if self.remat
-            else Block
-        )
+        block_cls = block_class(self.remat, self.remat_policy, in_scan=True)
         for j, is_global in enumerate(self.pattern):
             x = block_cls(
                 self.num_heads,
@@ -561,8 +564,7 @@ class Encoder(nn.Module):
         norm = layer_norm(self.dtype, "norm")
         if self.scan_layers:
             return self._scanned(x, rope, norm, layers)
-        policy = checkpoint_policy(self.remat_policy)
-        block_cls = nn.remat(Block, policy=policy) if self.remat else Block
+        block_cls = block_class(self.remat, self.remat_policy, in_scan=False)
         wanted = set(layers)
         outputs = {}
         for i in range(self.depth):

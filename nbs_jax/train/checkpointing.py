@@ -148,10 +148,11 @@ class TrainCheckpointer:
         meta = dict(restored["meta"])
         params, opt_state = restored["params"], restored["opt_state"]
         if saved_layout != run_layout:
-            convert = jax.jit(  # donated: one copy of the state at a time
+            # Not donated: stacked and unstacked leaves differ in shape, so XLA
+            # could not reuse the buffers (it warns); both copies exist briefly.
+            convert = jax.jit(
                 lambda tree: relayout(tree, saved_layout, run_layout),
                 out_shardings=(shardings.params, shardings.opt_state),
-                donate_argnums=0,
             )
             with jax.set_mesh(shardings.step.mesh):
                 params, opt_state = distributed.in_step(convert)((params, opt_state))
