@@ -113,10 +113,15 @@ OPTIONS = {
         "model.init.mimetic_qk=1.0",
         "model.init.mimetic_vo=0.5",
     ],  # fmt: skip
-    "aux+rope+mim+sincos": ["loss.attention_aux.weight=1.0", "model.rope=true",
-                            "model.init.pos_embed=sincos", "model.init.pos_embed_std=1.0",
-                            "model.init.view_embed_std=1.0", "model.init.mimetic_qk=1.0",
-                            "model.init.mimetic_vo=0.5"],  # fmt: skip
+    "aux+rope+mim+sincos": [
+        "loss.attention_aux.weight=1.0",
+        "model.rope=true",
+        "model.init.pos_embed=sincos",
+        "model.init.pos_embed_std=1.0",
+        "model.init.view_embed_std=1.0",
+        "model.init.mimetic_qk=1.0",
+        "model.init.mimetic_vo=0.5",
+    ],  # fmt: skip
     "fusion": ["model.early_fusion=true"],
 }
 DEFAULT_RUNGS = (

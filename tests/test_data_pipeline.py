@@ -241,8 +241,13 @@ def test_plain_crops_keep_the_native_scale():
     # Augmentation off: crops of the source, no resampling, so a constant
     # integer shift stays exact (the matching ladder's D0).
     config = tiny_config(
-        train=(("synthetic:50@seed=3,layout=plane,texture=dots,min_disp=8,max_disp=24,"
-                "disp_step=8,photometric=0", 1.0),),  # fmt: skip
+        train=(
+            (
+                "synthetic:50@seed=3,layout=plane,texture=dots,min_disp=8,max_disp=24,"
+                "disp_step=8,photometric=0",
+                1.0,
+            ),
+        ),  # fmt: skip
     )
     with config.unlocked():
         config.data.augment.enabled = False

@@ -97,8 +97,12 @@ def test_aux_weight_decays_linearly_to_zero():
 def test_loss_fn_adds_the_aux_term_only_when_on(weight):
     config = load_config(
         "nbs_tiny",
-        [*TINY_MODEL, "resolution=(28,42)", "model.attention_schedule=(1,3)",
-         f"loss.attention_aux.weight={weight}"],  # fmt: skip
+        [
+            *TINY_MODEL,
+            "resolution=(28,42)",
+            "model.attention_schedule=(1,3)",
+            f"loss.attention_aux.weight={weight}",
+        ],  # fmt: skip
     )
     model = build_model(config)
     params = init_params(config, jax.random.key(0))

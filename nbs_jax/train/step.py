@@ -145,9 +145,7 @@ def _grads(loss_fn, params, batch, rng, step, k, mesh, rules, param_shardings):
     zeros = jax.lax.with_sharding_constraint(
         jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params), param_shardings
     )
-    _, term_shapes = jax.eval_shape(
-        loss_fn, params, jax.tree.map(lambda x: x[0], micro), rng, step
-    )
+    _, term_shapes = jax.eval_shape(loss_fn, params, jax.tree.map(lambda x: x[0], micro), rng, step)
     term_zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), term_shapes)
     (grad_sum, term_sum), _ = jax.lax.scan(body, (zeros, term_zeros), (jnp.arange(k), micro))
     scale = 1.0 / k
