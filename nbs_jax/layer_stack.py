@@ -179,15 +179,9 @@ def _segments_of(encoder: Mapping[str, Any]) -> tuple[Segment, ...]:
 def layout_of(tree: Any) -> Layout:
     """The scanned layout of the first scanned encoder dict in `tree`, or None
     (unrolled, or no encoder blocks at all)."""
-    found: list[tuple[Segment, ...]] = []
-
-    def visit(node: Any) -> Any:
-        if _is_scanned(node) and not found:
-            found.append(_segments_of(node))
-        return node
-
-    jax.tree.map(visit, tree, is_leaf=_is_scanned)
-    return found[0] if found else None
+    scanned = (n for n in jax.tree.leaves(tree, is_leaf=_is_scanned) if _is_scanned(n))
+    first = next(scanned, None)
+    return None if first is None else _segments_of(first)
 
 
 def _stacked_sharding(sharding: Any, stacked: bool) -> Any:

@@ -79,11 +79,10 @@ def _left_log_attention(q: jax.Array, k: jax.Array, prefix: int, heads: Any) -> 
     return jax.nn.log_softmax(logits, axis=-1)
 
 
-def _target_log_prob(logp: jax.Array, index: jax.Array, weight: jax.Array) -> jax.Array:
-    """sum_j w_j log p(index_j) per head and query, (B, heads, h*w)."""
+def _target_log_probs(logp: jax.Array, index: jax.Array) -> jax.Array:
+    """log p of each query's two target keys, (B, heads, h*w, 2)."""
     idx = jnp.broadcast_to(index[:, None], (*logp.shape[:3], 2))
-    picked = jnp.take_along_axis(logp, idx, axis=-1)
-    return (picked * weight[:, None]).sum(-1)
+    return jnp.take_along_axis(logp, idx, axis=-1)
 
 
 def attention_aux_loss(
@@ -99,7 +98,7 @@ def attention_aux_loss(
     q, k = qk
     index, weight, ok = routing_targets(disparity, valid, patch, prefix)
     logp = _left_log_attention(q, k, prefix, slice(head, head + 1))
-    ce = -_target_log_prob(logp, index, weight)[:, 0]
+    ce = -(_target_log_probs(logp, index) * weight[:, None]).sum(-1)[:, 0]
     return jnp.sum(jnp.where(ok, ce, 0.0)) / jnp.maximum(ok.sum(), 1)
 
 
@@ -115,8 +114,7 @@ def routing_mass(
     q, k = qk
     index, weight, ok = routing_targets(disparity, valid, patch, prefix)
     logp = _left_log_attention(q, k, prefix, slice(None))
-    idx = jnp.broadcast_to(index[:, None], (*logp.shape[:3], 2))
-    mass = (jnp.exp(jnp.take_along_axis(logp, idx, axis=-1)) * weight[:, None]).sum(-1)
+    mass = (jnp.exp(_target_log_probs(logp, index)) * weight[:, None]).sum(-1)
     okf = ok[:, None].astype(jnp.float32)
     per_head = (mass * okf).sum((0, 2)) / jnp.maximum(okf.sum((0, 2)), 1)
     return per_head, jnp.asarray(1.0 / k.shape[1])

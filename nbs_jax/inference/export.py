@@ -65,25 +65,13 @@ def export_forward(
     return jax_export.export(fn, platforms=platforms)(*args)
 
 
-def export_checkpoint(
-    checkpoint: str | Path,
-    output: str | Path,
-    *,
-    batch: int = 1,
-    resolution: str | tuple[int, int] | None = None,
-    dtype: str | None = None,
-    attention: str | None = None,
-    weights: str = "embedded",
-    platforms: Sequence[str] = DEFAULT_PLATFORMS,
-) -> list[Path]:
-    """Exports a checkpoint's forward pass to `output`; returns the files written."""
+def export_checkpoint(checkpoint: str | Path, output: str | Path, **options: Any) -> list[Path]:
+    """Exports a checkpoint's forward pass to `output` (`options`: those of
+    `write_export`); returns the files written."""
     from nbs_jax.checkpoint import load_checkpoint
 
     config, params = load_checkpoint(checkpoint)
-    return write_export(
-        config, params, output, batch=batch, resolution=resolution, dtype=dtype,
-        attention=attention, weights=weights, platforms=platforms, checkpoint=checkpoint,
-    )  # fmt: skip
+    return write_export(config, params, output, checkpoint=checkpoint, **options)
 
 
 def write_export(

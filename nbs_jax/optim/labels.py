@@ -71,15 +71,16 @@ def matrix_spec(
     rules = BLOCK_MATRICES + (DECODER_CONVS if muon_on_convs else ())
     for pattern, spec in rules:
         if re.fullmatch(pattern, path):
-            if _STACKED.match(path):
+            stacked = _STACKED.match(path) is not None
+            if stacked:
                 spec = spec.shifted(1)  # the scan's leading layers axis
             rank = len(spec.fan_in) + len(spec.fan_out) + len(spec.batch)
             if len(shape) != rank:
-                stacked = " (with its leading layers axis)" if _STACKED.match(path) else ""
+                axis_note = " (with its leading layers axis)" if stacked else ""
                 fewer = "fewer" if len(shape) < rank else "more"
                 raise ValueError(
                     f"{path}: shape {shape} has {fewer} axes than the {rank} its rule "
-                    f"needs{stacked}"
+                    f"needs{axis_note}"
                 )
             spec.check(shape)
             return spec

@@ -15,7 +15,7 @@ ICI/NCCL/gloo). This module only decides whether to call it, and with what:
 processes (explicit values, `JAX_COORDINATOR_ADDRESS`, SLURM with more than
 one task, Open MPI with more than one rank); "on" always; "off" never.
 
-`compile_in_step` exists for CPU clusters: gloo builds a communicator the
+`in_step` exists for CPU clusters: gloo builds a communicator the
 first time a collective runs and waits a fixed 30 s (hard-coded in XLA) for
 its peers. On a loaded host one process can finish compiling the train step
 more than 30 s after another, and the first one's collective then fails with
@@ -136,12 +136,12 @@ def in_step(jitted: Any) -> Callable[..., Any]:
     """`jitted`, except that in a multi-process run every new argument signature
     is compiled ahead of time and first run only once all processes have
     compiled it, so that their first collectives start together (see above).
-    Call it under the mesh the function was jitted for."""
+    Wrap after `jax.distributed.initialize`; call under the function's mesh."""
+    if jax.process_count() == 1:
+        return jitted
     executables: dict[Any, Any] = {}
 
     def call(*args: Any) -> Any:
-        if jax.process_count() == 1:
-            return jitted(*args)
         leaves, tree = jax.tree.flatten(args)
         signature = tree, tuple((x.shape, x.dtype) for x in leaves)
         if signature not in executables:
