@@ -17,6 +17,9 @@ held-out pairs (seed 1000003; training uses seed 0). Data, easiest first:
   differences;
 - demo: the demo's data as it trains (augmentation, photometric differences).
 
+`A>B` is a curriculum: half the steps on A, then the other half on B from A's
+params, scored on B (e.g. `D0>D1`: whole-patch shifts before sub-patch ones).
+
 Columns: held-out EPE of the model, of the constant predictor (the mean
 training disparity) and of StereoSGBM (the demo's parameters, holes filled),
 and routing: the attention mass that the left patch tokens of the first
@@ -124,6 +127,14 @@ OPTIONS = {
     ],  # fmt: skip
     "fusion": ["model.early_fusion=true"],
 }
+# The full set plus one more option each: RoPE on values and outputs
+# (model.rope_values), QK-norm.
+FULL = "aux+rope+mim+pos1"
+OPTIONS[FULL + "+rv"] = [*OPTIONS[FULL], "model.rope_values=true"]
+OPTIONS[FULL + "+qknorm"] = [*OPTIONS[FULL], "model.qk_norm=true"]
+# Patch size: 16-px patches (4 x 8 tokens a view) put every disparity of D1
+# within one or two tokens.
+OPTIONS[FULL + "+rv+p16"] = [*OPTIONS[FULL + "+rv"], "model.patch_size=16"]
 DEFAULT_RUNGS = (
     "D0/base D0/mim+pos1 D0/rope+mim D0/aux+rope+mim D0/fusion "
     "D1/rope+mim D1/aux+rope+mim D1/fusion "
@@ -136,6 +147,7 @@ DEFAULT_RUNGS = (
 # its options ("base" is the demo's model with every option off).
 RESET = [
     "model.rope=false",
+    "model.rope_values=false",
     "model.qk_norm=false",
     "model.early_fusion=false",
     "model.init.pos_embed=normal",
@@ -230,16 +242,30 @@ def score(config: ConfigDict, params, samples: list[dict]) -> dict[str, float]:
     }
 
 
+def train_rung(config: ConfigDict, workdir: str) -> tuple:
+    state = train(config, workdir)
+    lines = (Path(workdir) / "metrics.jsonl").read_text().splitlines()
+    records = [json.loads(x) for x in lines if x]
+    return state, [r["l1"] for r in records if "l1" in r]
+
+
 def run_rung(rung: str, steps: int, extra: list[str], samples: int) -> dict:
-    config = rung_config(rung, steps, extra)
-    with tempfile.TemporaryDirectory(prefix="ladder_") as workdir:
-        t = time.perf_counter()
-        state = train(config, workdir)
-        seconds = time.perf_counter() - t
-        records = [
-            json.loads(x) for x in (Path(workdir) / "metrics.jsonl").read_text().splitlines() if x
-        ]
-    losses = [r["l1"] for r in records if "l1" in r]
+    """A rung `A>B/options` is a curriculum: half the steps on A, then the rest
+    on B from A's params (a fresh optimizer and warmup), scored on B."""
+    data, _, option = rung.partition("/")
+    stages = data.split(">")
+    lengths = [steps // len(stages)] * (len(stages) - 1)
+    lengths.append(steps - sum(lengths))
+    t = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="ladder_") as root:
+        previous = ""
+        for i, (stage, length) in enumerate(zip(stages, lengths, strict=True)):
+            config = rung_config(f"{stage}/{option}", length, extra)
+            if previous:
+                config = apply_overrides(config, [f"init_from.checkpoint={previous}"])
+            previous = str(Path(root) / str(i))
+            state, losses = train_rung(config, previous)
+    seconds = time.perf_counter() - t
     result = score(config, state.params, heldout(config, samples))
     return {"rung": rung, "steps": steps, "seconds": seconds, "train_l1": losses[-1], **result}
 

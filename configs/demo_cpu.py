@@ -46,6 +46,13 @@ DINOv2; `benchmarks/matching_ladder.py` measures them on graded data):
   output, so attention sees neither where a token is nor which view it is in.
 - `model.rope`: 2D axial RoPE, so a joint layer's logits see the offset
   between a left token and a right one.
+- `model.rope_values`: RoPE on values and outputs, so what a left token reads
+  from the right view arrives rotated by the offset it read from. Without it
+  the model has to learn disparity as the difference of two learnt absolute
+  position codes, and that is the plateau the demo sat on: in 300 ladder
+  steps on a plane shifted by 1-16 px (D1) the EPE went from 0.45 x the
+  constant predictor's to 0.08 x, and in the demo's 1800 steps from 1.66 px
+  to 1.29 px.
 - `loss.attention_aux` (weight 1, decayed to 0 over the first 300 steps): a
   training aid that teaches one head per global block to attend from each
   left token to its ground-truth right token. It routes within ~200 steps
@@ -65,15 +72,16 @@ constant 2.70 px, StereoSGBM 1.07 px):
 - the same with crops at the renderer's native scale: the pipeline used to
   render at exactly 64x128 and upscale every sample by >= 1/16 to make room
   for its crop, so training never saw the held-out pairs' scale: 1.66
-  (0.615 x the constant predictor), the default;
-- the default with `--minutes 60` (7200 steps): 0.74, below SGBM; the
-  training L1 only drops sharply after step ~2700, past this plan's 1800;
+  (0.615 x the constant predictor);
+- that config with `--minutes 60` (7200 steps): 0.74, below SGBM; the
+  training L1 only dropped sharply after step ~2700, past this plan's 1800;
 - batch 4 for 3600 steps (more updates, same samples): 2.24 at step 1200
   against 1.96 at the same number of samples, and 0.27 s a step (not half
   of batch 8's 0.42 s); stopped, not kept;
 - `loss.attention_aux.final_weight=0.1` (a floor that keeps the taught head
   routing: its cross-entropy stays ~1.15 instead of climbing to ~2.5): 1.59,
-  within the spread of two runs of one config (1.60 and 1.66), so not kept.
+  within the spread of two runs of one config (1.60 and 1.66), so not kept;
+- `model.rope_values` on: 1.29 (0.478 x the constant predictor), the default.
 
 The `demo` section is read by `nbs_jax.demo` only: `minutes` is the budget the
 step count above was sized for (on 2 CPU cores). `--minutes M` rescales every
@@ -105,6 +113,7 @@ def get_config() -> ConfigDict:
     c.model.decoder.layers = (1, 3, 4, 5)
     # From-scratch options (benchmarks/matching_ladder.py; see the docstring).
     c.model.rope = True
+    c.model.rope_values = True
     c.model.init.pos_embed_std = 1.0
     c.model.init.view_embed_std = 1.0
     c.model.init.mimetic_qk = 1.0

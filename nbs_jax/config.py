@@ -72,6 +72,9 @@ def base_config() -> ConfigDict:
     c.model.qk_norm = False  # LayerNorm with a learnable gain on q and k
     c.model.rope = False  # 2D axial RoPE on patch tokens' q and k
     c.model.rope_base = 100.0  # DINOv3's base, coordinates in [-1, 1]
+    # With rope: rotate values by their key's position and outputs back by the
+    # query's, so what a token reads carries the offset it read from.
+    c.model.rope_values = False
     # Diagnostic baseline, not NBS: both views on channels into one patch embedding.
     c.model.early_fusion = False
     c.model.init = ConfigDict()

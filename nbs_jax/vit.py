@@ -27,7 +27,7 @@ grid and the view embedding. With DINOv2 weights none of them is needed.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import flax.linen as nn
@@ -153,6 +153,13 @@ class AttentionOptions:
         registers unrotated (DINOv3 / CroCo style): coordinates normalised to
         [-1, 1] per axis, periods rope_base^(4i / head_dim). Both views use the
         same coordinates, so a joint layer sees a left-right pair's offset.
+      rope_values: with rope, also rotate each value by its key's position and
+        each attention output back by its query's position (RoPE on values and
+        outputs), so output_i = sum_j p_ij R(x_j - x_i) v_j: what a token reads
+        carries the offset it read from, linearly in the attention weights. A
+        stereo model trained from scratch otherwise has to learn disparity as
+        the difference of two learnt absolute position codes. Use it with
+        rope for models without pretraining; no pretrained ViT has it.
       capture_qk: sow the (post-RoPE, post-norm) q and k of global blocks into
         the "intermediates" collection, for the attention auxiliary loss and
         the routing diagnostic. Adds no parameter.
@@ -163,6 +170,7 @@ class AttentionOptions:
     qk_norm: bool = False
     rope: bool = False
     rope_base: float = 100.0
+    rope_values: bool = False
     capture_qk: bool = False
 
 
@@ -211,6 +219,20 @@ def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
     rotated = jnp.concatenate([-x2, x1], axis=-1)
     cos, sin = (t[:, None, :].astype(x.dtype) for t in (cos, sin))
     return (x * cos + rotated * sin).reshape(shape)
+
+
+def relative_value_attention(
+    attend: Callable[[jax.Array, jax.Array, jax.Array], jax.Array],
+    q: jax.Array,
+    k: jax.Array,
+    v: jax.Array,
+    cos: jax.Array,
+    sin: jax.Array,
+) -> jax.Array:
+    """`attend` with values rotated by their key's position and outputs rotated
+    back by their query's: out_i = sum_j p_ij R(pos_j - pos_i) v_j, so a token
+    that reads from an offset d gets R(d) applied to what it reads."""
+    return apply_rope(attend(q, k, apply_rope(v, cos, sin)), cos, -sin)
 
 
 def sincos_grid(size: int, width: int) -> np.ndarray:
@@ -332,7 +354,11 @@ class Attention(nn.Module):
             q, k = apply_rope(q, *rope), apply_rope(k, *rope)
         if self.capture:
             self.sow("intermediates", "qk", (q, k))
-        out = get_attention(self.attention, self.block_size)(q, k, v)
+        attend = get_attention(self.attention, self.block_size)
+        if rope is not None and self.options.rope_values:
+            out = relative_value_attention(attend, q, k, v, *rope)
+        else:
+            out = attend(q, k, v)
         out = nn.with_logical_constraint(out, ("batch", "length", "heads", "head_dim"))
         return HeadOutput(width, self.dtype, inits["out"], name="out")(out)
 

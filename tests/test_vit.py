@@ -8,9 +8,17 @@ import numpy as np
 import pytest
 from helpers import random_params
 
+from nbs_jax.attention import xla_attention
 from nbs_jax.config import load_config
+from nbs_jax.errors import ConfigError
 from nbs_jax.model import abstract_params, build_model, count_params, init_params
-from nbs_jax.vit import Attention, AttentionOptions, apply_rope, rope_tables
+from nbs_jax.vit import (
+    Attention,
+    AttentionOptions,
+    apply_rope,
+    relative_value_attention,
+    rope_tables,
+)
 
 BASE = ["model.size=test", "resolution=(56, 84)", "model.layerscale_init=1.0"]
 
@@ -112,6 +120,35 @@ def test_rope_is_applied_per_view_in_the_joint_layout():
     x = jax.random.normal(jax.random.key(1), (2, prefix + h * w, 4, hd))
     joint = apply_rope(x.reshape(1, -1, 4, hd), cos, sin).reshape(x.shape)
     np.testing.assert_allclose(joint, apply_rope(x, cos, sin), atol=1e-6)
+
+
+def test_rope_values_carry_the_offset_read_from():
+    # One-hot attention from query i to key j over equal values: the output is
+    # the value rotated by pos_j - pos_i, the same for every pair at one offset.
+    h, w, hd = 1, 8, 16
+    cos, sin = rope_tables((h, w), 0, hd, base=100.0)
+    c = jax.random.normal(jax.random.key(0), (hd,))
+    v = jnp.broadcast_to(c, (1, w, 1, hd))
+
+    def read(i: int, j: int) -> np.ndarray:
+        q = jnp.zeros((1, w, 1, hd)).at[0, i, 0, 0].set(1.0)
+        k = jnp.zeros((1, w, 1, hd)).at[0, j, 0, 0].set(1e4)  # logit 1e4/4 for (i, j) only
+        return np.asarray(relative_value_attention(xla_attention, q, k, v, cos, sin))[0, i, 0]
+
+    np.testing.assert_allclose(read(2, 2), c, atol=1e-5)  # offset 0: no rotation
+    np.testing.assert_allclose(read(1, 4), read(3, 6), atol=1e-5)
+    np.testing.assert_allclose(read(4, 1), read(6, 3), atol=1e-5)
+    assert np.abs(read(1, 4) - read(1, 3)).max() > 0.05 * np.abs(c).max()
+    assert np.abs(read(1, 4) - read(4, 1)).max() > 0.05 * np.abs(c).max()
+
+
+def test_rope_values_needs_rope():
+    with pytest.raises(ConfigError, match="model.rope=true"):
+        build_model(config("model.rope_values=true"))
+    cfg = config("model.rope=true")
+    params = random_params(cfg)
+    out = forward(config("model.rope=true", "model.rope_values=true"), params)
+    assert np.isfinite(out).all() and np.abs(out - forward(cfg, params)).max() > 1e-2
 
 
 def _captured_logits(options, x):
