@@ -19,6 +19,16 @@ shape. They agree numerically, forward and backward (tests/test_attention.py):
   so a multi-platform `jax.export` carries both).
 - "cudnn": `jax.nn.dot_product_attention(implementation="cudnn")`, the
   FlashAttention kernel on NVIDIA GPUs (fp16/bf16 only).
+- "pallas_tpu": the Pallas TPU FlashAttention kernel
+  (`jax.experimental.pallas.ops.tpu.flash_attention`), TPU only.
+- "pallas_gpu": the Pallas Triton FlashAttention kernel
+  (`jax.experimental.pallas.ops.gpu.attention.mha`), GPU only.
+
+The two Pallas kernels also run on CPU in Pallas interpret mode
+(`interpret=True`), which is how the tests check them against "xla"; that
+proves the wrappers' layout, padding, masking and scale and the kernels'
+arithmetic, not their compilation or speed on the hardware (nothing here was
+run on a TPU or GPU).
 """
 
 from __future__ import annotations
@@ -33,7 +43,10 @@ from nbs_jax.errors import ConfigError
 
 AttentionFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
-IMPLEMENTATIONS = ("xla", "rows", "blocked", "auto", "cudnn")
+IMPLEMENTATIONS = ("xla", "rows", "blocked", "auto", "cudnn", "pallas_tpu", "pallas_gpu")
+
+# The jax backend each hardware-only implementation needs (jax.default_backend()).
+REQUIRED_BACKEND = {"cudnn": "gpu", "pallas_tpu": "tpu", "pallas_gpu": "gpu"}
 
 
 def xla_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
@@ -174,6 +187,187 @@ def cudnn_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
     return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
 
 
+def _require_backend(name: str) -> None:
+    backend = jax.default_backend()
+    if backend != REQUIRED_BACKEND[name]:
+        raise ConfigError(
+            f"model.attention={name!r} needs a {REQUIRED_BACKEND[name].upper()}; jax runs on "
+            f"{backend} (pass interpret=True to {name}_attention to emulate it on CPU)"
+        )
+
+
+def _pad_axis(x: jax.Array, axis: int, size: int) -> jax.Array:
+    widths = [(0, 0)] * x.ndim
+    widths[axis] = (0, size - x.shape[axis])
+    return jnp.pad(x, widths)
+
+
+# The TPU kernel's key blocks must be multiples of its 128 lanes, and so must
+# the padded sequence (blocks divide it).
+TPU_LANES = 128
+
+
+def _tpu_interpreted(fn: AttentionFn) -> AttentionFn:
+    """`fn` with every Pallas TPU kernel it traces, backward ones included, in
+    interpret mode. The mode is a context read when a pallas_call is traced,
+    and a custom_vjp's backward is traced later, outside any `with` around the
+    forward call, hence a custom_vjp of our own that re-enters it."""
+    from jax.experimental.pallas import tpu as pltpu
+
+    @jax.custom_vjp
+    def run(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+        with pltpu.force_tpu_interpret_mode():
+            return fn(q, k, v)
+
+    def forward(q: jax.Array, k: jax.Array, v: jax.Array):
+        with pltpu.force_tpu_interpret_mode():
+            return jax.vjp(fn, q, k, v)  # the vjp function is a pytree of residuals
+
+    def backward(vjp_fn, cotangent: jax.Array):
+        with pltpu.force_tpu_interpret_mode():
+            return vjp_fn(cotangent)
+
+    run.defvjp(forward, backward)
+    return run
+
+
+def pallas_tpu_attention(
+    q: jax.Array,
+    k: jax.Array,
+    v: jax.Array,
+    *,
+    block_size: int = TPU_LANES,
+    interpret: bool = False,
+) -> jax.Array:
+    """The Pallas TPU FlashAttention kernel on (B, N, H, D) inputs.
+
+    The kernel wants (B, H, N, D), key blocks that are multiples of 128 and
+    divide the key length, and a head_dim of at most 128 or a multiple of 128.
+    So queries and keys are padded with zeros to a multiple of `block_size`
+    (a multiple of 128; NBS's 2 * (1 + R + h * w) tokens are never one), padded
+    keys are masked out through the kernel's segment ids (real keys segment 0,
+    padded ones 1, every query 0) and padded query rows are cut off; a head_dim
+    above 128 that is not a multiple of it is zero-padded (zeros change no
+    logit and add output columns that are cut off). The scale is head_dim**-0.5
+    of the real head_dim, the kernel's `sm_scale`. Gradients are the kernel's
+    own backward kernels (dK/dV and dQ).
+
+    `interpret=True` runs the kernel in Pallas TPU interpret mode
+    (`pltpu.force_tpu_interpret_mode`), which works on CPU; without it anything
+    but a TPU backend raises a ConfigError (checked at trace time from
+    `jax.default_backend()`, so a TPU export cannot be traced on a CPU host).
+    """
+    from jax.experimental.pallas.ops.tpu import flash_attention as tpu_flash
+
+    if block_size % TPU_LANES:
+        raise ConfigError(f"pallas_tpu block_size must be a multiple of 128, got {block_size}")
+    if not interpret:
+        _require_backend("pallas_tpu")
+    b, nq, h, d = q.shape
+    nk = k.shape[1]
+    # Equal, 128-aligned blocks no larger than the padded lengths.
+    block_q = min(block_size, -(-nq // TPU_LANES) * TPU_LANES)
+    block_k = min(block_size, -(-nk // TPU_LANES) * TPU_LANES)
+    lq, lk = -(-nq // block_q) * block_q, -(-nk // block_k) * block_k
+    dp = d if d <= TPU_LANES else -(-d // TPU_LANES) * TPU_LANES
+    blocks = tpu_flash.BlockSizes(
+        block_q=block_q,
+        block_k_major=block_k,
+        block_k=block_k,
+        block_b=1,
+        block_q_major_dkv=block_q,
+        block_k_major_dkv=block_k,
+        block_k_dkv=block_k,
+        block_q_dkv=block_q,
+        block_k_major_dq=block_k,
+        block_k_dq=block_k,
+        block_q_dq=block_q,
+    )
+
+    def kernel(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+        segment_ids = None
+        if lk != nk:
+            segment_ids = tpu_flash.SegmentIds(
+                q=jnp.zeros((b, lq), jnp.int32),
+                kv=jnp.broadcast_to((jnp.arange(lk) >= nk).astype(jnp.int32), (b, lk)),
+            )
+        return tpu_flash.flash_attention(
+            q, k, v, segment_ids=segment_ids, sm_scale=d**-0.5, block_sizes=blocks
+        )
+
+    q, k, v = (x.swapaxes(1, 2) for x in (q, k, v))  # (B, H, N, D)
+    q = _pad_axis(_pad_axis(q, 2, lq), 3, dp)
+    k = _pad_axis(_pad_axis(k, 2, lk), 3, dp)
+    v = _pad_axis(_pad_axis(v, 2, lk), 3, dp)
+    out = (_tpu_interpreted(kernel) if interpret else kernel)(q, k, v)
+    return out[:, :, :nq, :d].swapaxes(1, 2)
+
+
+def pallas_gpu_attention(
+    q: jax.Array,
+    k: jax.Array,
+    v: jax.Array,
+    *,
+    block_size: int = 128,
+    backward_block_size: int = 32,
+    interpret: bool = False,
+) -> jax.Array:
+    """The Pallas Triton FlashAttention kernel (`pallas.ops.gpu.attention.mha`).
+
+    It takes (B, N, H, D) as it is; the head_dim is padded to a power of two
+    inside the kernel. Sequences must be multiples of the blocks, so queries
+    and keys are both padded with zeros to one length, a multiple of the
+    forward block (`block_size`, a power of two, capped at the length rounded
+    up to a power of two and at least 16, Triton's smallest dot). Padded keys
+    are masked out with the kernel's segment ids (real tokens 0, padding 1);
+    its segment ids are shared by queries and keys, so query padding rows get
+    1 too and attend only to the zero padding, and are cut off. That sharing
+    is also why the key length must not be shorter than the query length
+    (self-attention, as in the model, always qualifies). The scale is
+    head_dim**-0.5, the kernel's `sm_scale`; gradients are the library's
+    Triton backward kernel (blocks of `backward_block_size`).
+
+    `interpret=True` runs it in Pallas interpret mode, which works on CPU;
+    without it anything but a GPU backend raises a ConfigError (checked at
+    trace time from `jax.default_backend()`). On a GPU, fp32 inputs go through
+    the kernel's default-precision dots, which Triton may run as TF32.
+    """
+    from jax.experimental.pallas.ops.gpu import attention as gpu_flash
+
+    if block_size < 16 or block_size & (block_size - 1):
+        raise ConfigError(f"pallas_gpu block_size must be a power of two >= 16, got {block_size}")
+    if not interpret:
+        _require_backend("pallas_gpu")
+    b, nq, h, d = q.shape
+    nk = k.shape[1]
+    if nk < nq:
+        raise ValueError(f"pallas_gpu needs at least as many keys as queries, got {nk} < {nq}")
+    block = min(block_size, max(16, 1 << (nk - 1).bit_length()))
+    length = -(-nk // block) * block
+    back = min(backward_block_size, block)
+    q, k, v = (_pad_axis(x, 1, length) for x in (q, k, v))
+    segment_ids = None
+    if length != nk:
+        segment_ids = jnp.broadcast_to((jnp.arange(length) >= nk).astype(jnp.int32), (b, length))
+    out = gpu_flash.mha(
+        q,
+        k,
+        v,
+        segment_ids,
+        sm_scale=d**-0.5,
+        block_sizes=gpu_flash.BlockSizes(
+            block_q=block,
+            block_k=block,
+            block_q_dkv=back,
+            block_kv_dkv=back,
+            block_q_dq=back,
+            block_kv_dq=back,
+        ),
+        interpret=interpret,
+    )
+    return out[:, :nq]
+
+
 def get_attention(name: str, block_size: int = 256) -> AttentionFn:
     if name == "xla":
         return xla_attention
@@ -185,4 +379,10 @@ def get_attention(name: str, block_size: int = 256) -> AttentionFn:
         return functools.partial(auto_attention, block_size=block_size)
     if name == "cudnn":
         return cudnn_attention
+    # The Pallas kernels keep their libraries' tiles (128; `block_size` is
+    # tuned for the pure-JAX loops on CPU).
+    if name == "pallas_tpu":
+        return pallas_tpu_attention
+    if name == "pallas_gpu":
+        return pallas_gpu_attention
     raise ConfigError(f"model.attention must be one of {IMPLEMENTATIONS}, got {name!r}")

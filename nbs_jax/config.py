@@ -54,7 +54,7 @@ def base_config() -> ConfigDict:
     # "nbs" (paper), "da3" (Depth Anything 3), "all_local", "all_global", or a
     # tuple of 0-based global layer indices.
     c.model.attention_schedule = "nbs"
-    c.model.attention = "xla"  # "xla" | "blocked" | "cudnn"
+    c.model.attention = "xla"  # nbs_jax.attention.IMPLEMENTATIONS
     c.model.attention_block_size = 256  # key/query block for "blocked"; 256 is fastest on CPU
     c.model.dtype = "float32"  # compute dtype; params stay float32
     c.model.remat = False  # rematerialise each transformer block

@@ -10,6 +10,8 @@ from nbs_jax.attention import (
     auto_attention,
     blocked_attention,
     get_attention,
+    pallas_gpu_attention,
+    pallas_tpu_attention,
     rows_attention,
     xla_attention,
 )
@@ -96,7 +98,15 @@ def test_auto_lowers_to_rows_on_cpu_and_exports_for_other_platforms():
 
 
 def test_get_attention_knows_every_implementation():
-    assert set(IMPLEMENTATIONS) == {"xla", "rows", "blocked", "auto", "cudnn"}
+    assert set(IMPLEMENTATIONS) == {
+        "xla",
+        "rows",
+        "blocked",
+        "auto",
+        "cudnn",
+        "pallas_tpu",
+        "pallas_gpu",
+    }
     for name in IMPLEMENTATIONS:
         assert callable(get_attention(name, block_size=32))
     q, k, v = qkv(1, 70, 70, 2, 8)
@@ -106,5 +116,70 @@ def test_get_attention_knows_every_implementation():
 
 
 def test_unknown_implementation():
-    with pytest.raises(ConfigError, match="model.attention"):
+    # The message names every valid choice.
+    with pytest.raises(ConfigError, match="model.attention.*pallas_tpu.*pallas_gpu.*'flashy'"):
         get_attention("flashy")
+
+
+# The Pallas kernels in Pallas interpret mode, which runs them on CPU: slow, so
+# small shapes (batch 1, 2 heads). Token counts that no block divides check the
+# padding and the masking of padded keys.
+PALLAS = {
+    "pallas_tpu": functools.partial(pallas_tpu_attention, interpret=True),
+    "pallas_gpu": functools.partial(pallas_gpu_attention, interpret=True),
+}
+
+
+@pytest.mark.parametrize(
+    "name,nq,nk,d,block",
+    [
+        ("pallas_tpu", 70, 70, 16, 128),  # one 128 block, 58 padded keys
+        ("pallas_tpu", 140, 140, 16, 128),  # two blocks, the second mostly padding
+        ("pallas_tpu", 128, 128, 64, 128),  # no padding, no segment ids
+        ("pallas_tpu", 20, 45, 16, 128),  # cross lengths
+        ("pallas_gpu", 70, 70, 16, 32),  # three blocks, 26 padded keys
+        ("pallas_gpu", 64, 64, 64, 32),  # blocks divide the length: no segment ids
+        ("pallas_gpu", 45, 45, 24, 128),  # block capped at 64; head_dim padded to 32
+        ("pallas_gpu", 20, 45, 16, 16),  # fewer queries than keys
+    ],
+)
+def test_pallas_equals_xla(name, nq, nk, d, block):
+    q, k, v = qkv(1, nq, nk, 2, d, seed=5)
+    got = jax.jit(functools.partial(PALLAS[name], block_size=block))(q, k, v)
+    assert got.shape == q.shape
+    np.testing.assert_allclose(got, xla_attention(q, k, v), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "name,n,block",
+    [("pallas_tpu", 70, 128), ("pallas_gpu", 70, 32)],  # both padded
+)
+def test_pallas_gradients_equal_xla(name, n, block):
+    q, k, v = qkv(1, n, n, 2, 16, seed=6)
+    cotangent = jax.random.normal(jax.random.key(8), q.shape)
+
+    def grads(f):
+        return jax.grad(lambda *a: (f(*a) * cotangent).sum(), argnums=(0, 1, 2))(q, k, v)
+
+    got = jax.jit(lambda: grads(functools.partial(PALLAS[name], block_size=block)))()
+    for g, want in zip(got, grads(xla_attention), strict=True):
+        np.testing.assert_allclose(g, want, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("name,backend", [("pallas_tpu", "tpu"), ("pallas_gpu", "gpu")])
+def test_pallas_refuses_other_backends(name, backend):
+    if jax.default_backend() == backend:
+        pytest.skip(f"runs on {backend}")
+    q, k, v = qkv(1, 40, 40, 2, 16)
+    with pytest.raises(ConfigError, match=f"{name}.*needs a {backend.upper()}"):
+        jax.jit(get_attention(name))(q, k, v)
+
+
+def test_pallas_block_sizes_are_checked():
+    q, k, v = qkv(1, 40, 40, 2, 16)
+    with pytest.raises(ConfigError, match="multiple of 128"):
+        pallas_tpu_attention(q, k, v, block_size=64, interpret=True)
+    with pytest.raises(ConfigError, match="power of two"):
+        pallas_gpu_attention(q, k, v, block_size=48, interpret=True)
+    with pytest.raises(ValueError, match="at least as many keys"):
+        pallas_gpu_attention(*qkv(1, 45, 20, 2, 16), interpret=True)

@@ -51,8 +51,12 @@ def export_forward(
     platforms = tuple(p.lower() for p in platforms)
     if unknown := sorted(set(platforms) - set(PLATFORMS)):
         raise ConfigError(f"unknown platform(s) {unknown}; choose from {PLATFORMS}")
-    if attention == "cudnn" and set(platforms) - {"cuda"}:
-        raise ConfigError(f"attention 'cudnn' lowers only for cuda, not for {platforms}")
+    kernel_platforms = {"cudnn": {"cuda"}, "pallas_gpu": {"cuda", "rocm"}, "pallas_tpu": {"tpu"}}
+    if attention in kernel_platforms and set(platforms) - kernel_platforms[attention]:
+        raise ConfigError(
+            f"attention {attention!r} lowers only for {sorted(kernel_platforms[attention])}, "
+            f"not for {platforms}"
+        )
     h, w = check_resolution(resolution, config.model.patch_size)
     forward = model_forward(config, dtype=dtype, attention=attention)
     image = jax.ShapeDtypeStruct((batch, h, w, 3), jnp.float32)

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nbs_jax.attention import REQUIRED_BACKEND
 from nbs_jax.config import ConfigDict, parse_resolution
 from nbs_jax.data import io, sizing
 from nbs_jax.errors import ConfigError, InputError
@@ -234,7 +235,7 @@ class Predictor:
         """A predictor for a checkpoint (workdir, checkpoint root or step directory).
 
         `resolution` defaults to the config's native one; `dtype` ("fp32", "bf16",
-        "fp16") and `attention` ("xla", "blocked", "cudnn") to the config's.
+        "fp16") and `attention` (`nbs_jax.attention.IMPLEMENTATIONS`) to the config's.
         A given `config` must match the checkpoint's parameters. `lr_check`
         (True or an `LRCheck`) adds the right view's disparity, a confidence
         and an occlusion mask to every prediction.
@@ -242,8 +243,11 @@ class Predictor:
         from nbs_jax.checkpoint import load_checkpoint
 
         config, params = load_checkpoint(path, config)
-        if (attention or config.model.attention) == "cudnn" and jax.default_backend() != "gpu":
-            raise ConfigError(f"attention 'cudnn' needs a GPU; jax runs on {jax.default_backend()}")
+        name = attention or config.model.attention
+        if (needs := REQUIRED_BACKEND.get(name)) and jax.default_backend() != needs:
+            raise ConfigError(
+                f"attention {name!r} needs a {needs.upper()}; jax runs on {jax.default_backend()}"
+            )
         return cls(
             model_forward(config, dtype=dtype, attention=attention),
             params,
