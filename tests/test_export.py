@@ -150,6 +150,7 @@ def test_bad_bundles_and_options(tiny_checkpoint, tmp_path):
         export_forward(config, params, batch=1, resolution=(30, 42))
     with pytest.raises(ConfigError, match="unknown platform"):
         export_forward(config, params, batch=1, resolution=NATIVE, platforms=("cpu", "metal9"))
-    with pytest.raises(ConfigError, match="cudnn"):
-        export_forward(config, params, batch=1, resolution=NATIVE, attention="cudnn")
+    for kernel in ("cudnn", "pallas_gpu", "pallas_tpu"):  # hardware-only kernels, cpu asked
+        with pytest.raises(ConfigError, match=f"{kernel}.*lowers only for"):
+            export_forward(config, params, batch=1, resolution=NATIVE, attention=kernel)
     assert main(["export", "--checkpoint", str(tmp_path / "none"), "-o", "x.jax"]) == 2

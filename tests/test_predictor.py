@@ -203,6 +203,9 @@ def test_from_checkpoint_matches_the_live_model(tiny, tmp_path):
         Predictor.from_checkpoint(tmp_path / "run", config=wider)
     with pytest.raises(CheckpointError, match="does not exist"):
         Predictor.from_checkpoint(tmp_path / "nowhere")
+    for kernel, device in (("pallas_tpu", "TPU"), ("pallas_gpu", "GPU")):  # jax runs on cpu
+        with pytest.raises(ConfigError, match=f"'{kernel}' needs a {device}"):
+            Predictor.from_checkpoint(tmp_path / "run", attention=kernel)
 
 
 def test_loading_a_checkpoint_logs_no_read_only_warning(tiny, tmp_path, caplog):
