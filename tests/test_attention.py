@@ -166,6 +166,14 @@ def test_pallas_gradients_equal_xla(name, n, block):
         np.testing.assert_allclose(g, want, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("name,block", [("pallas_tpu", 128), ("pallas_gpu", 16)])
+def test_pallas_bf16_close_to_fp32(name, block):
+    q, k, v = qkv(1, 40, 40, 2, 16, seed=4)
+    out = PALLAS[name](*(x.astype(jnp.bfloat16) for x in (q, k, v)), block_size=block)
+    assert out.dtype == jnp.bfloat16
+    np.testing.assert_allclose(out.astype(jnp.float32), xla_attention(q, k, v), atol=0.05)
+
+
 @pytest.mark.parametrize("name,backend", [("pallas_tpu", "tpu"), ("pallas_gpu", "gpu")])
 def test_pallas_refuses_other_backends(name, backend):
     if jax.default_backend() == backend:
@@ -183,3 +191,21 @@ def test_pallas_block_sizes_are_checked():
         pallas_gpu_attention(q, k, v, block_size=48, interpret=True)
     with pytest.raises(ValueError, match="at least as many keys"):
         pallas_gpu_attention(*qkv(1, 45, 20, 2, 16), interpret=True)
+
+
+@pytest.mark.parametrize("name,backend", [("pallas_tpu", "tpu"), ("pallas_gpu", "gpu")])
+def test_model_attention_reaches_the_pallas_kernels(name, backend):
+    """`model.attention` selects the kernels inside the encoder: off their
+    hardware tracing the tiny encoder raises their ConfigError. (Its layers'
+    odd token counts are the unit tests' above; a full interpreted encoder is
+    too slow for this 2-core suite.)"""
+    from nbs_jax.config import load_config
+    from nbs_jax.model import build_encoder
+
+    if jax.default_backend() == backend:
+        pytest.skip(f"runs on {backend}")
+    config = load_config("nbs_tiny", ["model.size=test", "resolution=(28, 42)"])
+    images = jax.ShapeDtypeStruct((1, 2, 28, 42, 3), jnp.float32)
+    encoder = build_encoder(config.model, attention=name)
+    with pytest.raises(ConfigError, match=f"'{name}' needs a {backend.upper()}"):
+        jax.eval_shape(lambda x: encoder.init(jax.random.key(0), x, (3,)), images)
