@@ -135,12 +135,11 @@ OPTIONS[FULL + "+qknorm"] = [*OPTIONS[FULL], "model.qk_norm=true"]
 # Patch size: 16-px patches (4 x 8 tokens a view) put every disparity of D1
 # within one or two tokens.
 OPTIONS[FULL + "+rv+p16"] = [*OPTIONS[FULL + "+rv"], "model.patch_size=16"]
-DEFAULT_RUNGS = (
-    "D0/base D0/mim+pos1 D0/rope+mim D0/aux+rope+mim D0/fusion "
-    "D1/rope+mim D1/aux+rope+mim D1/fusion "
-    "D2/base D2/rope+mim D2/aux+rope+mim D2/fusion "
-    "D3/aux+rope+mim D3/fusion"
-).split()
+DEFAULT_RUNGS = [
+    *("D0/base", f"D0/{FULL}", f"D0/{FULL}+rv", f"D1/{FULL}", f"D1/{FULL}+rv"),
+    *("D2/base", f"D2/{FULL}", f"D2/{FULL}+rv", "D2/fusion"),
+    *(f"D3/{FULL}", f"D3/{FULL}+rv", "D3/fusion"),
+]
 
 
 # The demo config's from-scratch choices, undone so that each rung names all of
@@ -274,13 +273,13 @@ def format_row(r: dict) -> str:
     ratio = r["epe"] / r["constant"]
     routing_text = "    -" if np.isnan(r["routing"]) else f"{r['routing']:5.1f}x"
     return (
-        f"{r['rung']:<22} {r['steps']:>5} {r['epe']:>7.2f} {r['constant']:>8.2f} {ratio:>7.2f} "
+        f"{r['rung']:<28} {r['steps']:>5} {r['epe']:>7.2f} {r['constant']:>8.2f} {ratio:>7.2f} "
         f"{r['sgbm']:>6.2f} {routing_text:>8} {r['train_l1']:>7.2f} {r['seconds']:>6.0f}"
     )
 
 
 HEADER = (
-    f"{'rung':<22} {'steps':>5} {'EPE':>7} {'constant':>8} {'/const':>7} {'SGBM':>6} "
+    f"{'rung':<28} {'steps':>5} {'EPE':>7} {'constant':>8} {'/const':>7} {'SGBM':>6} "
     f"{'routing':>8} {'trainL1':>7} {'sec':>6}"
 )
 
