@@ -146,13 +146,17 @@ def base_config() -> ConfigDict:
 
     # Read by nbs_jax.train.mesh / partitioning: the device mesh and the layout on it.
     c.mesh = ConfigDict()
-    # Devices per slice along (data, fsdp, tensor); one may be -1 (the rest).
+    # Devices per slice along (data, fsdp, sequence, tensor); one may be -1 (the rest).
+    # `sequence` > 1 shards the encoder's tokens (sequence parallelism,
+    # nbs_jax.sequence_parallel); the batch is split over data and fsdp only.
     c.mesh.data = -1
     c.mesh.fsdp = 1
+    c.mesh.sequence = 1
     c.mesh.tensor = 1
     # Slices (TPU multislice; processes elsewhere) along each axis; all 1 = one slice.
     c.mesh.dcn_data = 1
     c.mesh.dcn_fsdp = 1
+    c.mesh.dcn_sequence = 1
     c.mesh.dcn_tensor = 1
     # Logical axes -> mesh axes: "auto" (the preset using every mesh axis > 1),
     # "dp", "fsdp", "tp", "fsdp_tp", or ((logical_axis, mesh_axes), ...).

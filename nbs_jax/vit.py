@@ -19,6 +19,11 @@ layouts): XLA compiles one body per segment instead of 24 blocks, and on
 backends that drop remat's barriers in unrolled code (XLA:CPU) the scan keeps
 them. The network and its outputs are the same.
 
+Under mesh rules that shard the token axis ('length', `mesh.sequence > 1`),
+the tokens of each view are padded to a multiple of the shard count and split
+over devices in every layer, and attention runs on query shards against
+gathered keys (nbs_jax.sequence_parallel). Otherwise nothing changes.
+
 Options for models trained from scratch (all off by default, so the paper's
 configs stay DINOv2-faithful; see `AttentionOptions`): mimetic q/k/v/out
 initialisation, QK-norm, 2D axial RoPE, and the init scale of the positional
@@ -35,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nbs_jax import sequence_parallel
 from nbs_jax.attention import get_attention
 from nbs_jax.errors import ConfigError, InputError
 from nbs_jax.layer_stack import LAYERS_AXIS, Segment, block_name, scan_segments, unit_name
@@ -317,7 +323,17 @@ class Attention(nn.Module):
         return inits
 
     @nn.compact
-    def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
+    def __call__(
+        self,
+        x: jax.Array,
+        rope: tuple[jax.Array, jax.Array] | None = None,
+        tokens: int | None = None,
+        joint: bool = False,
+    ) -> jax.Array:
+        """x: (B, L, D), the layout choosing the scope (a local layer folds
+        views into B, a global one into L). With `tokens` (sequence
+        parallelism), x is (B, V, N', D) with N' the padded, sharded tokens of a
+        view and `tokens` its real ones, and `joint` chooses the scope."""
         width = x.shape[-1]
         head_dim = width // self.num_heads
         inits = self._inits(width)
@@ -330,10 +346,20 @@ class Attention(nn.Module):
             k = layer_norm(self.dtype, "key_norm", use_bias=False)(k)
         if rope is not None:
             q, k = apply_rope(q, *rope), apply_rope(k, *rope)
-        if self.capture:
-            self.sow("intermediates", "qk", (q, k))
-        out = get_attention(self.attention, self.block_size)(q, k, v)
-        out = nn.with_logical_constraint(out, ("batch", "length", "heads", "head_dim"))
+        fn = get_attention(self.attention, self.block_size)
+        if tokens is None:
+            if self.capture:
+                self.sow("intermediates", "qk", (q, k))
+            out = fn(q, k, v)
+            out = nn.with_logical_constraint(out, ("batch", "length", "heads", "head_dim"))
+        else:
+            if self.capture:  # the unsharded layout's (B, V N, H, hd)
+                b, views, _, h, hd = q.shape
+                self.sow("intermediates", "qk", tuple(
+                    t[:, :, :tokens].reshape(b, views * tokens, h, hd) for t in (q, k)
+                ))  # fmt: skip
+            out = sequence_parallel.attention(fn, q, k, v, tokens=tokens, joint=joint)
+            out = nn.with_logical_constraint(out, sequence_parallel.QKV_AXES)
         return HeadOutput(width, self.dtype, inits["out"], name="out")(out)
 
 
@@ -395,13 +421,15 @@ class Block(nn.Module):
     layerscale_init: float = 1e-5
     dtype: jnp.dtype = jnp.float32
     options: AttentionOptions = AttentionOptions()
+    # Real tokens per view when x holds them padded and sharded over the
+    # sequence axis (nbs_jax.sequence_parallel); None: unsharded.
+    seq_tokens: int | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
         b, v, n, d = x.shape
         y = layer_norm(self.dtype, "norm1")(x)
-        y = y.reshape(b, v * n, d) if self.is_global else y.reshape(b * v, n, d)
-        y = Attention(
+        attn = Attention(
             self.num_heads,
             self.attention,
             self.block_size,
@@ -409,8 +437,13 @@ class Block(nn.Module):
             self.options,
             capture=self.options.capture_qk and self.is_global,
             name="attn",
-        )(y, rope)
-        x = x + LayerScale(self.layerscale_init, name="ls1")(y.reshape(b, v, n, d))
+        )
+        if self.seq_tokens is None:
+            y = y.reshape(b, v * n, d) if self.is_global else y.reshape(b * v, n, d)
+            y = attn(y, rope).reshape(b, v, n, d)
+        else:
+            y = attn(y, rope, tokens=self.seq_tokens, joint=self.is_global)
+        x = x + LayerScale(self.layerscale_init, name="ls1")(y)
         y = Mlp(self.mlp_dim, self.dtype, name="mlp")(layer_norm(self.dtype, "norm2")(x))
         x = x + LayerScale(self.layerscale_init, name="ls2")(y)
         return nn.with_logical_constraint(x, ("batch", "view", "length", "embed"))
@@ -441,6 +474,7 @@ class _Unit(nn.Module):
     remat_policy: str = "nothing_saveable"
     dtype: jnp.dtype = jnp.float32
     options: AttentionOptions = AttentionOptions()
+    seq_tokens: int | None = None  # see Block
 
     @nn.compact
     def __call__(
@@ -457,6 +491,7 @@ class _Unit(nn.Module):
                 layerscale_init=self.layerscale_init,
                 dtype=self.dtype,
                 options=self.options,
+                seq_tokens=self.seq_tokens,
                 name=unit_name(j),
             )(x, rope)
         return x, None
@@ -561,9 +596,23 @@ class Encoder(nn.Module):
             head_dim = d // self.num_heads
             rope = rope_tables((h, w), prefix.shape[0], head_dim, self.options.rope_base)
 
+        # Sequence parallelism: pad each view's tokens to a multiple of the
+        # shards and split them (nbs_jax.sequence_parallel); `tokens` is None
+        # when the token axis is not sharded, and then nothing changes.
+        tokens, shards = None, sequence_parallel.token_shards()
+        if shards > 1:
+            tokens = x.shape[2]
+            sequence_parallel.check(tokens, shards, self.attention)
+            x = sequence_parallel.pad_tokens(x, shards)
+            x = nn.with_logical_constraint(x, ("batch", "view", "length", "embed"))
+            if rope is not None:  # padded rows: cos 1, sin 0, the identity
+                cos, sin = rope
+                pad = ((0, x.shape[2] - tokens), (0, 0))
+                rope = jnp.pad(cos, pad, constant_values=1.0), jnp.pad(sin, pad)
+
         norm = layer_norm(self.dtype, "norm")
         if self.scan_layers:
-            return self._scanned(x, rope, norm, layers)
+            return self._scanned(x, rope, norm, layers, tokens)
         block_cls = block_class(self.remat, self.remat_policy, in_scan=False)
         wanted = set(layers)
         outputs = {}
@@ -577,10 +626,11 @@ class Encoder(nn.Module):
                 layerscale_init=self.layerscale_init,
                 dtype=self.dtype,
                 options=self.options,
+                seq_tokens=tokens,
                 name=block_name(i),
             )(x, rope)
             if i in wanted:
-                outputs[i] = norm(x)
+                outputs[i] = _unshard(norm(x), tokens)
         return [outputs[i] for i in layers]
 
     def segments(self) -> tuple[Segment, ...]:
@@ -593,6 +643,7 @@ class Encoder(nn.Module):
         rope: tuple[jax.Array, jax.Array] | None,
         norm: nn.LayerNorm,
         layers: Sequence[int],
+        tokens: int | None = None,
     ) -> list[jax.Array]:
         segments = self.segments()
         ends = {seg.stop - 1 for seg in segments}
@@ -624,11 +675,21 @@ class Encoder(nn.Module):
                 remat_policy=self.remat_policy,
                 dtype=self.dtype,
                 options=self.options,
+                seq_tokens=tokens,
                 name=seg.name,
             )(x, rope)
             if seg.stop - 1 in layers:
-                outputs[seg.stop - 1] = norm(x)
+                outputs[seg.stop - 1] = _unshard(norm(x), tokens)
         return [outputs[i] for i in layers]
+
+
+def _unshard(x: jax.Array, tokens: int | None) -> jax.Array:
+    """Sequence-parallel tokens (B, V, N', D) -> whole tokens (B, V, N, D), the
+    layout the decoder reads; unsharded tokens (`tokens` None) pass."""
+    if tokens is None:
+        return x
+    x = nn.with_logical_constraint(x, ("batch", "view", None, "embed"))
+    return x[:, :, :tokens]
 
 
 class PatchEmbed(nn.Module):

@@ -1,4 +1,4 @@
-"""The device mesh: axes (data, fsdp, tensor), sized by the `mesh` config.
+"""The device mesh: axes (data, fsdp, sequence, tensor), sized by the `mesh` config.
 
 Each axis size is the product of an ICI part (devices inside one slice or
 granule, `mesh.data`, `mesh.fsdp`, `mesh.tensor`) and a DCN part (across
@@ -11,6 +11,11 @@ so a node's GPUs are contiguous along the last axes). For TPU multislice set
 heavy collectives (fsdp all-gathers, tensor all-reduces) inside a slice and
 puts only the once-per-step gradient all-reduce of `data` on the slower DCN.
 Without slice indices (CPU, GPU) the granules of a hybrid mesh are processes.
+
+`sequence` (default 1) splits the encoder's tokens (nbs_jax.sequence_parallel):
+its all-gathers of keys and values run in every attention layer, so it sits
+next to `tensor` on the fast inner axes. Configs written before it existed lack
+`mesh.sequence` and `mesh.dcn_sequence`; they read as 1.
 """
 
 from __future__ import annotations
@@ -26,7 +31,9 @@ from jax.sharding import Mesh
 from nbs_jax.config import ConfigDict
 from nbs_jax.errors import ConfigError
 
-MESH_AXES = ("data", "fsdp", "tensor")
+MESH_AXES = ("data", "fsdp", "sequence", "tensor")
+# Configs saved before an axis existed lack its keys; such an axis has size 1.
+_DEFAULT_SIZE = 1
 
 
 def _resolve(sizes: Sequence[int], total: int, keys: Sequence[str], what: str) -> tuple[int, ...]:
@@ -70,20 +77,21 @@ def mesh_shape(
     """(ICI shape, DCN shape) over MESH_AXES for `devices` (default: all)."""
     devices = list(jax.devices() if devices is None else devices)
     dcn_keys = [f"mesh.dcn_{a}" for a in MESH_AXES]
-    dcn_config = [mesh_config[f"dcn_{a}"] for a in MESH_AXES]
+    dcn_config = [mesh_config.get(f"dcn_{a}", _DEFAULT_SIZE) for a in MESH_AXES]
     if all(s == 1 for s in dcn_config):
-        dcn = (1, 1, 1)
+        dcn = (1,) * len(MESH_AXES)
     else:
         granules, _ = _granules(devices)
         dcn = _resolve(dcn_config, granules, dcn_keys, "slices/processes")
     per_granule = len(devices) // math.prod(dcn)
     ici_keys = [f"mesh.{a}" for a in MESH_AXES]
-    ici = _resolve([mesh_config[a] for a in MESH_AXES], per_granule, ici_keys, "devices per slice")
+    ici_config = [mesh_config.get(a, _DEFAULT_SIZE) for a in MESH_AXES]
+    ici = _resolve(ici_config, per_granule, ici_keys, "devices per slice")
     return ici, dcn
 
 
 def device_grid(mesh_config: ConfigDict, devices: Sequence[jax.Device]) -> np.ndarray:
-    """The devices laid out as an array of shape data x fsdp x tensor."""
+    """The devices laid out as an array of shape data x fsdp x sequence x tensor."""
     devices = list(devices)
     ici, dcn = mesh_shape(mesh_config, devices)
     if math.prod(dcn) > 1:
@@ -95,7 +103,7 @@ def device_grid(mesh_config: ConfigDict, devices: Sequence[jax.Device]) -> np.nd
 
 
 def make_mesh(mesh_config: ConfigDict, devices: Sequence[jax.Device] | None = None) -> Mesh:
-    """The (data, fsdp, tensor) mesh of `mesh_config` over `devices` (default: all)."""
+    """The (data, fsdp, sequence, tensor) mesh of `mesh_config` over `devices` (default: all)."""
     devices = jax.devices() if devices is None else devices
     return Mesh(np.asarray(device_grid(mesh_config, devices)), MESH_AXES)
 

@@ -4,7 +4,8 @@ The model names every parameter axis ('embed', 'heads', 'head_dim', 'mlp',
 'conv_in', 'conv_out', 'norm', 'layers' (the leading axis of scanned layers,
 `model.scan_layers`) or None) and constrains its activations with
 ('batch', 'view', 'length', 'embed'), ('batch', 'length', 'heads',
-'head_dim') and ('batch', 'length', 'mlp'). A rule set is an ordered tuple of
+'head_dim') and ('batch', 'view', 'length', 'mlp') (and, sequence-parallel,
+('batch', 'view', 'length', 'heads', 'head_dim')). A rule set is an ordered tuple of
 (logical axis, mesh axes) pairs; flax applies them in order and skips a rule
 whose mesh axes are already taken in that array, so one 'embed' rule shards
 parameters over fsdp while activations, whose 'batch' came first and took
@@ -19,6 +20,11 @@ fsdp, keep 'embed' whole. Presets (`mesh.rules`):
   over tensor; the batch over data and fsdp.
 - "fsdp_tp": both.
 - "auto" (default): the preset that uses every mesh axis larger than 1.
+
+With `mesh.sequence > 1` every preset also maps the activations' token axis
+'length' to the sequence axis (sequence parallelism, nbs_jax.sequence_parallel);
+with `mesh.sequence == 1` the presets are unchanged. Explicit rules must then
+name it themselves, e.g. `("length", "sequence")`.
 
 Every preset keeps 'layers' replicated (and the fsdp fallback below never
 picks it): a scan slices one layer per step, so stacked weights are sharded
@@ -54,6 +60,8 @@ _TENSOR = (("heads", "tensor"), ("mlp", "tensor"))
 # The leading axis of scanned (stacked) layers: each scan step slices one
 # layer out of it, which a sharded axis would turn into a gather per step.
 _LAYERS = (LAYERS_AXIS, None)
+# The encoder's tokens, only added when the mesh has a sequence axis > 1.
+_SEQUENCE = ("length", "sequence")
 
 PRESETS: dict[str, Rules] = {
     "dp": (_BATCH, _LAYERS),
@@ -64,7 +72,7 @@ PRESETS: dict[str, Rules] = {
 
 
 def _auto_preset(mesh: Mesh) -> str:
-    fsdp, tensor = mesh.shape["fsdp"] > 1, mesh.shape["tensor"] > 1
+    fsdp, tensor = mesh.shape.get("fsdp", 1) > 1, mesh.shape.get("tensor", 1) > 1
     return {(False, False): "dp", (True, False): "fsdp", (False, True): "tp"}.get(
         (fsdp, tensor), "fsdp_tp"
     )
@@ -90,14 +98,21 @@ def _check_rules(rules: Any) -> Rules:
 def logical_rules(mesh_config: ConfigDict, mesh: Mesh) -> Rules:
     """The rule set of `mesh.rules` (a preset name or explicit pairs)."""
     rules = mesh_config.rules
+    sequence = mesh.shape.get("sequence", 1) > 1
     if isinstance(rules, str):
         name = _auto_preset(mesh) if rules == "auto" else rules
         if name not in PRESETS:
             raise ConfigError(
                 f"mesh.rules must be 'auto', one of {sorted(PRESETS)} or rule pairs, got {rules!r}"
             )
-        return PRESETS[name]
-    return _check_rules(rules)
+        return (*PRESETS[name], _SEQUENCE) if sequence else PRESETS[name]
+    rules = _check_rules(rules)
+    if sequence and nn.logical_to_mesh_axes(("length",), rules)[0] is None:
+        raise ConfigError(
+            f"mesh.sequence={mesh.shape['sequence']} but mesh.rules map no activation axis to "
+            "it: add ('length', 'sequence') (the encoder's tokens), or use a preset"
+        )
+    return rules
 
 
 def _axis_size(mesh: Mesh, axes: Any) -> int:
@@ -186,3 +201,8 @@ def batch_sharding(mesh: Mesh, rules: Rules) -> NamedSharding:
 def batch_shards(mesh: Mesh, rules: Rules) -> int:
     """Number of ways the batch axis is split."""
     return _axis_size(mesh, nn.logical_to_mesh_axes(("batch",), rules)[0])
+
+
+def token_shards(mesh: Mesh, rules: Rules) -> int:
+    """Number of ways the encoder's token axis ('length') is split (sequence parallelism)."""
+    return _axis_size(mesh, nn.logical_to_mesh_axes(("length",), rules)[0])

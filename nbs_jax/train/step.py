@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from nbs_jax import routing
+from nbs_jax import routing, sequence_parallel
 from nbs_jax.config import ConfigDict
 from nbs_jax.errors import ConfigError
 from nbs_jax.losses import total_loss, valid_mask
@@ -58,6 +58,17 @@ def check_batch_layout(config: ConfigDict, batch_shards: int) -> int:
             f"must be divisible by the {batch_shards} batch shards of the mesh"
         )
     return batch // k
+
+
+def check_sequence_layout(config: ConfigDict, token_shards: int) -> None:
+    """Raises ConfigError, before anything compiles, if the tokens of a view at
+    `config.resolution` cannot be split `token_shards` ways (mesh.sequence)."""
+    if token_shards == 1:
+        return
+    m = config.model
+    (h, w), p = config.resolution, m.patch_size
+    tokens = 1 + m.num_registers + (h // p) * (w // p)
+    sequence_parallel.check(tokens, token_shards, m.attention)
 
 
 def _gt_mean(batch: Batch, signed: bool = False) -> jax.Array:
@@ -169,6 +180,7 @@ def make_train_step(
     """
     k = config.train.microbatches
     check_batch_layout(config, partitioning.batch_shards(mesh, rules))
+    check_sequence_layout(config, partitioning.token_shards(mesh, rules))
     loss_fn = make_loss_fn(model, config)
 
     def step(state: TrainState, batch: Batch) -> tuple[TrainState, Metrics]:
