@@ -9,7 +9,7 @@ import pytest
 from helpers import TINY_MODEL
 from jax.sharding import PartitionSpec as P
 
-from nbs_jax.config import load_config
+from nbs_jax.config import ConfigDict, load_config
 from nbs_jax.errors import ConfigError
 from nbs_jax.model import build_model
 from nbs_jax.optim import build_optimizer
@@ -31,11 +31,21 @@ def _fake_devices(n, per_process):
 
 
 def test_mesh_sizes_fill_the_rest():
-    assert dict(mesh_lib.make_mesh(_config().mesh).shape) == {"data": 8, "fsdp": 1, "tensor": 1}
+    shape = dict(mesh_lib.make_mesh(_config().mesh).shape)
+    assert shape == {"data": 8, "fsdp": 1, "sequence": 1, "tensor": 1}
     mesh = mesh_lib.make_mesh(_config("mesh.fsdp=2", "mesh.tensor=2").mesh)
-    assert dict(mesh.shape) == {"data": 2, "fsdp": 2, "tensor": 2}
+    assert dict(mesh.shape) == {"data": 2, "fsdp": 2, "sequence": 1, "tensor": 2}
     mesh = mesh_lib.make_mesh(_config("mesh.data=1", "mesh.fsdp=-1").mesh, jax.devices()[:4])
-    assert dict(mesh.shape) == {"data": 1, "fsdp": 4, "tensor": 1}
+    assert dict(mesh.shape) == {"data": 1, "fsdp": 4, "sequence": 1, "tensor": 1}
+    mesh = mesh_lib.make_mesh(_config("mesh.fsdp=2", "mesh.sequence=2").mesh)
+    assert dict(mesh.shape) == {"data": 2, "fsdp": 2, "sequence": 2, "tensor": 1}
+
+
+def test_configs_saved_before_the_sequence_axis_load():
+    mesh_config = _config("mesh.fsdp=2").mesh.to_dict()
+    del mesh_config["sequence"], mesh_config["dcn_sequence"]
+    mesh = mesh_lib.make_mesh(ConfigDict(mesh_config))
+    assert dict(mesh.shape) == {"data": 4, "fsdp": 2, "sequence": 1, "tensor": 1}
 
 
 @pytest.mark.parametrize(
@@ -43,8 +53,9 @@ def test_mesh_sizes_fill_the_rest():
     [
         (("mesh.fsdp=3",), "cannot be split"),
         (("mesh.data=2",), "multiply to 2, but there are 8"),
-        (("mesh.fsdp=-1",), "at most one of mesh.data, mesh.fsdp, mesh.tensor"),
+        (("mesh.fsdp=-1",), "at most one of mesh.data, mesh.fsdp, mesh.sequence, mesh.tensor"),
         (("mesh.tensor=0",), "mesh.tensor must be a positive size"),
+        (("mesh.sequence=3",), "cannot be split"),
     ],
 )
 def test_bad_mesh_sizes_name_the_key(overrides, match):
@@ -57,7 +68,7 @@ def test_hybrid_mesh_keeps_granules_contiguous():
     config = _config("mesh.dcn_data=-1", "mesh.fsdp=2", "mesh.tensor=2")
     grid = mesh_lib.device_grid(config.mesh, _fake_devices(8, per_process=4))
     ids = np.vectorize(lambda d: d.id)(grid)
-    assert ids.shape == (2, 2, 2)
+    assert ids.shape == (2, 2, 1, 2)
     for data_index in range(2):  # each data slice lives in one process
         assert {d // 4 for d in ids[data_index].ravel()} == {data_index}
     with pytest.raises(ConfigError, match="slices/processes"):

@@ -109,7 +109,18 @@ def test_fsdp_tensor_mesh_matches_one_device(reference):
 def test_data_parallel_with_gradient_accumulation_matches_one_device(reference):
     # 8-way data parallel, and the batch of 16 taken as 2 microbatches of 8.
     setup = Setup(["train.microbatches=2"], jax.devices())
-    assert dict(setup.mesh.shape) == {"data": 8, "fsdp": 1, "tensor": 1}
+    assert dict(setup.mesh.shape) == {"data": 8, "fsdp": 1, "sequence": 1, "tensor": 1}
+    state = jax.device_put(reference[0], setup.shardings)
+    new_state, metrics = setup.step_fn()(state, _batch(setup.config))
+    _assert_same_step(reference, jax.device_get(new_state.params), jax.device_get(metrics))
+
+
+@pytest.mark.slow
+def test_sequence_parallel_step_matches_one_device(reference):
+    # Tokens split 4 ways (11 per view, padded to 12), the batch 2 ways;
+    # tests/test_sequence_parallel.py checks more meshes, scan and RoPE.
+    setup = Setup(["mesh.data=2", "mesh.sequence=4"], jax.devices())
+    assert partitioning.token_shards(setup.mesh, setup.rules) == 4
     state = jax.device_put(reference[0], setup.shardings)
     new_state, metrics = setup.step_fn()(state, _batch(setup.config))
     _assert_same_step(reference, jax.device_get(new_state.params), jax.device_get(metrics))
