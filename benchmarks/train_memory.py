@@ -3,6 +3,7 @@
     python benchmarks/train_memory.py                          # the full table (long)
     python benchmarks/train_memory.py --resolutions 1932x1330 --devices 1
     python benchmarks/train_memory.py --set model.scan_layers=true --set model.remat=true
+    python benchmarks/train_memory.py --sequence 8:1,16:1      # FSDP only, no sequence axis
 
 Sizes that are no multiple of the 14-px patch are padded up to one (3840x2160
 runs as 3850x2170), as `nbs_jax.data.sizing` pads an input. Nothing runs:
@@ -17,8 +18,11 @@ stage: bf16 compute, blocked attention, PE grid 296) at batch 1 per device;
 `--set` overrides apply on top, and the row names the remat and scan
 settings that were used. N devices are simulated CPU devices
 (`--xla_force_host_platform_device_count`), one subprocess per case, laid out
-as FSDP over all of them: the mesh has no sequence axis yet, so activations
-are not sharded over devices beyond the batch.
+as `mesh.sequence` = S (`--sequence N:S`, default 4 for 8 and 16 devices) times
+`mesh.fsdp` = N / S: the tokens of each view are split S ways in every layer
+(sequence parallelism, nbs_jax.sequence_parallel) and parameters, gradients
+and optimizer state N / S ways, with one pair per fsdp shard (batch N / S).
+Each row names its mesh.
 """
 
 from __future__ import annotations
@@ -33,6 +37,12 @@ import time
 GIB = 1024**3
 BASE = "stage2_highres_1932x1330"
 RESOLUTIONS = ("966x546", "1932x1330", "2872x1984", "3840x2160")
+SEQUENCE = "8:4,16:4"  # devices:sequence shards; other device counts get 1
+
+
+def _sequence(text: str, devices: int) -> int:
+    shards = dict(item.split(":") for item in text.split(",") if item)
+    return int(shards.get(str(devices), 1))
 
 
 def _wh(text: str) -> tuple[int, int]:
@@ -51,7 +61,10 @@ def child(args: argparse.Namespace) -> None:
     p = int(load_config(args.config, args.set).model.patch_size)
     w, h = (-(-v // p) * p for v in _wh(args.resolution))
     devices = args.devices
-    overrides = [f"resolution=({h},{w})", f"train.batch_size={devices}", *args.set]
+    sequence = _sequence(args.sequence, devices)
+    mesh = [f"mesh.fsdp={devices // sequence}", f"mesh.sequence={sequence}"]
+    batch = f"train.batch_size={devices // sequence}"  # one pair per fsdp shard
+    overrides = [f"resolution=({h},{w})", batch, *mesh, *args.set]
     t0 = time.perf_counter()
     case = Case(args.config, overrides, devices=devices)
     m = case.compile().memory_analysis()
@@ -68,6 +81,7 @@ def child(args: argparse.Namespace) -> None:
         "padded_to": f"{w}x{h}",
         "devices": devices,
         "mesh": dict(case.mesh.shape),
+        "batch": int(case.config.train.batch_size),
         "backend": jax.devices()[0].platform,
         "remat": bool(c.remat),
         "remat_policy": str(c.get("remat_policy", "")),
@@ -89,7 +103,8 @@ def run_case(resolution: str, devices: int, args: argparse.Namespace) -> dict | 
         XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
     )
     cmd = [sys.executable, __file__, "--child", "--config", args.config,
-           "--resolution", resolution, "--devices", str(devices)]  # fmt: skip
+           "--resolution", resolution, "--devices", str(devices),
+           "--sequence", args.sequence]  # fmt: skip
     for item in args.set:
         cmd += ["--set", item]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
@@ -104,9 +119,9 @@ def run_case(resolution: str, devices: int, args: argparse.Namespace) -> dict | 
 def print_row(r: dict) -> None:
     mesh = " ".join(f"{k}={v}" for k, v in r["mesh"].items() if v > 1) or "one device"
     settings = f"remat={r['remat']}" + (f"({r['remat_policy']})" if r["remat"] else "")
-    settings += f" scan={r['scan_layers']} {r['attention']} {r['dtype']}"
+    settings += f" scan={r['scan_layers']} {r['attention']} {r['dtype']} batch={r['batch']}"
     print(
-        f"{r['resolution']:>10} {r['devices']:>3} {mesh:<14} {r['peak_gib']:9.1f} "
+        f"{r['resolution']:>10} {r['devices']:>3} {mesh:<22} {r['peak_gib']:9.1f} "
         f"{r['temporaries_gib']:9.1f} {r['state_gib']:8.2f} {r['compile_s']:8.0f}  {settings}",
         flush=True,
     )
@@ -117,6 +132,12 @@ def main() -> None:
     parser.add_argument("--config", default=BASE)
     parser.add_argument("--resolutions", default=",".join(RESOLUTIONS))
     parser.add_argument("--devices", default="1,8,16", help="comma-separated device counts")
+    parser.add_argument(
+        "--sequence",
+        default=SEQUENCE,
+        help=f"devices:mesh.sequence pairs (default {SEQUENCE}); the rest of a case's devices "
+        "are fsdp, and device counts not named get sequence 1",
+    )
     parser.add_argument("--set", action="append", default=[], help="config override a.b=value")
     parser.add_argument("--json", help="append every row to this JSONL file")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -128,7 +149,7 @@ def main() -> None:
         return
 
     print(f"train-step memory per device, config {args.config}, overrides {args.set or 'none'}")
-    print(f"{'WxH':>10} {'dev':>3} {'mesh':<14} {'peak GiB':>9} {'temp GiB':>9} "
+    print(f"{'WxH':>10} {'dev':>3} {'mesh':<22} {'peak GiB':>9} {'temp GiB':>9} "
           f"{'state':>8} {'compile':>8}  settings")  # fmt: skip
     for resolution in args.resolutions.split(","):
         for devices in (int(d) for d in args.devices.split(",")):

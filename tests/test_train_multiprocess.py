@@ -1,9 +1,10 @@
-"""Two processes x two CPU devices (launch/local_multiprocess.py, gloo) train
-exactly like one process with four devices.
+"""Two processes x four CPU devices (launch/local_multiprocess.py, gloo) train
+exactly like one process with eight devices.
 
 The two-process run uses the hybrid mesh (`mesh.dcn_data=-1`: data parallel
-across processes, FSDP inside each); the one-process run lays the same
-(data=2, fsdp=2) mesh over its four devices. The global batches hold the same
+across processes, FSDP and sequence parallelism inside each: 13 tokens per
+view, padded to 14 and split 2 ways); the one-process run lays the same
+(data=2, fsdp=2, sequence=2) mesh over its eight devices. The global batches hold the same
 pairs (the pipeline's stream is sharded per process and reassembled with
 `jax.make_array_from_process_local_data`), so the losses agree up to the
 order of floating-point sums.
@@ -38,6 +39,7 @@ OVERRIDES = [
     "optim.warmup_steps=2",
     f"optim.total_steps={STEPS}",
     "mesh.fsdp=2",
+    "mesh.sequence=2",
     "checkpoint.every=100",
     "eval.every=0",
 ]
@@ -77,7 +79,7 @@ def test_two_processes_match_one_process(tmp_path):
             "--processes",
             "2",
             "--devices",
-            "2",
+            "4",
             "--log-dir",
             str(tmp_path / "logs"),
             "--timeout",
@@ -92,9 +94,9 @@ def test_two_processes_match_one_process(tmp_path):
     )
     logs = "\n".join(p.read_text() for p in sorted((tmp_path / "logs").glob("proc_*.log")))
     assert proc.returncode == 0, proc.stdout + proc.stderr + logs
-    assert "mesh(data=2, fsdp=2, tensor=1) over 4 devices in 2 process(es)" in logs
+    assert "mesh(data=2, fsdp=2, sequence=2, tensor=1) over 8 devices in 2 process(es)" in logs
 
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8")
     proc = subprocess.run(_train(single), env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
