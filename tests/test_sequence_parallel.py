@@ -130,6 +130,7 @@ def test_sharded_loss_and_gradients_match_one_device(reference, overrides):
         assert "f32[2,2,6,22]" in hlo and "f32[4,2,3,11]" in hlo
 
 
+@pytest.mark.slow  # two compiles: ~47 s on the shared 2-core host, ~10 s of CPU
 def test_scanned_layers_with_rope_match_one_device(reference):
     # Scanned layers (depth 4, outputs 0-3: four single-layer segments) and
     # RoPE, whose tables are padded with identity rows.
