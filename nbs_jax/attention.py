@@ -108,7 +108,17 @@ def blocked_attention(
         (acc, _, row_sum), _ = jax.lax.scan(key_step, init, (kblocks, vblocks, key_valid))
         return (acc / row_sum).astype(v.dtype)
 
-    out = jax.lax.map(query_block, qblocks)  # (num_qb, B, H, qb, D)
+    if q.dtype == v.dtype:
+        # In place: block i of the result overwrites block i of q. A lax.map
+        # would stack the results into a zero-initialised buffer, which
+        # XLA:CPU's scheduler allocates at the start of the program, one per
+        # layer, all held at once (8 GiB of them for ViT-L at 3840x2160).
+        def step(i, blocks):
+            return blocks.at[i].set(query_block(blocks[i]))
+
+        out = jax.lax.fori_loop(0, num_qb, step, qblocks)  # (num_qb, B, H, qb, D)
+    else:
+        out = jax.lax.map(query_block, qblocks)
     out = out.transpose(1, 2, 0, 3, 4).reshape(b, h, num_qb * qb, d)[:, :, :nq]
     return out.swapaxes(1, 2)
 
@@ -154,7 +164,14 @@ def rows_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, block_size: int 
 
         return jax.lax.map(one_block, q_head)
 
-    out = jax.lax.map(one_head, (q, k, v))  # (B*H, num_qb, qb, D)
+    if q.dtype == v.dtype:  # in place, as in blocked_attention (no hoisted zero stack)
+
+        def step(i, out):
+            return out.at[i].set(one_head((out[i], k[i], v[i])))
+
+        out = jax.lax.fori_loop(0, b * h, step, q)  # (B*H, num_qb, qb, D)
+    else:
+        out = jax.lax.map(one_head, (q, k, v))
     out = out.reshape(b, h, num_qb * qb, d)[:, :, :nq]
     return out.swapaxes(1, 2)
 

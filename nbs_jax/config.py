@@ -94,6 +94,11 @@ def base_config() -> ConfigDict:
     # count negative ground truth as valid). Same parameters either way.
     c.model.decoder.output = "positive"
     c.model.decoder.negative_range = 0.25  # a; read only by "signed"
+    # Above this many output pixels (2048^2; 1932x1330 is 2.6 M) the DPT's
+    # full-resolution tail runs in strips of tile_rows rows (nbs_jax.dpt), which
+    # keeps 4K inference's peak down; 0 = never. Outputs agree to float rounding.
+    c.model.decoder.tile_pixels = 4_194_304
+    c.model.decoder.tile_rows = 128
 
     c.loss = ConfigDict()
     c.loss.gm_weight = 1.0  # paper: plain sum of L1 and gradient matching

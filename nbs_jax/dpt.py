@@ -12,6 +12,16 @@ whose disparities can be negative. Both have the same parameters.
 Bilinear resizes use half-pixel centres (as jax.image.resize) where the torch
 reference uses align_corners=True; the decoder is trained from scratch, so
 nothing has to match it numerically.
+
+High resolutions (`tile_pixels`): the last fusion block's x2 upsampling and
+the head run at 8x the patch grid and at full resolution, with 128-256
+channels: at 3840x2160 one such map is 2.6-4 GiB in fp32, and they held most
+of the forward's peak. Past `tile_pixels` output pixels that tail is computed
+in strips of `tile_rows` rows (two `lax.map`s: the 8x map, then the output),
+each with the one-row halo its 3x3 convolution needs, so only the 8x map at
+128 channels is ever whole. The arithmetic of every pixel is the one of the
+untiled path (outputs agree to float rounding); below the threshold the
+untiled graph runs, unchanged.
 """
 
 from __future__ import annotations
@@ -71,6 +81,61 @@ def _resize(x: jax.Array, size: tuple[int, int]) -> jax.Array:
     return x
 
 
+def _resize_rows(x: jax.Array, rows: jax.Array, size: tuple[int, int]) -> jax.Array:
+    """Rows `rows` of `_resize(x, size)`, the same arithmetic; rows outside
+    [0, size[0]) come back as zeros (a convolution's zero padding)."""
+    n_in, n_out = x.shape[1], size[0]
+    clipped = jnp.clip(rows, 0, n_out - 1)
+    if n_in == n_out:
+        y = jnp.take(x, clipped, axis=1)
+    else:
+        lo, hi, frac = _linear_weights(n_in, n_out)
+        f = jnp.take(jnp.asarray(frac, x.dtype), clipped).reshape(1, -1, 1, 1)
+        lo, hi = jnp.take(jnp.asarray(lo), clipped), jnp.take(jnp.asarray(hi), clipped)
+        y = jnp.take(x, lo, axis=1) * (1 - f) + jnp.take(x, hi, axis=1) * f
+    y = _resize(y, (y.shape[1], size[1]))
+    inside = (rows >= 0) & (rows < n_out)
+    return jnp.where(inside[None, :, None, None], y, jnp.zeros((), y.dtype))
+
+
+def _conv_with(params: dict, x: jax.Array, dtype, pad_rows: bool = True) -> jax.Array:
+    """`nn.Conv`'s computation with given params (stride 1, odd square kernel,
+    'same' padding; the row padding left out when `pad_rows` is False)."""
+    kernel = params["kernel"]
+    pad = (kernel.shape[0] - 1) // 2
+    x, kernel, bias = x.astype(dtype), kernel.astype(dtype), params["bias"].astype(dtype)
+    y = jax.lax.conv_general_dilated(
+        x,
+        kernel,
+        (1, 1),
+        ((pad, pad) if pad_rows else (0, 0), (pad, pad)),
+        lhs_dilation=(1, 1),
+        rhs_dilation=(1, 1),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
+    return y + bias.reshape(1, 1, 1, -1)
+
+
+def _strips(fn, n_rows: int, strip: int) -> jax.Array:
+    """fn(first_row) -> (B, strip, ...) over ceil(n_rows / strip) strips, one at
+    a time, joined on axis 1 and cut to n_rows.
+
+    The loop writes into a buffer made of the first strip repeated, not a
+    `lax.map`'s zero-initialised stack: XLA:CPU's scheduler hoists such a
+    data-independent buffer to the start of the program, and it would be held
+    through the whole encoder.
+    """
+    n = -(-n_rows // strip)
+    first = fn(jnp.int32(0))
+    out = jnp.concatenate([first] * n, axis=1) if n > 1 else first
+
+    def body(i, out):
+        start = i * strip
+        return jax.lax.dynamic_update_slice_in_dim(out, fn(start), start, axis=1)
+
+    return jax.lax.fori_loop(1, n, body, out)[:, :n_rows]
+
+
 class ResidualConvUnit(nn.Module):
     features: int
     dtype: jnp.dtype = jnp.float32
@@ -87,10 +152,20 @@ class FusionBlock(nn.Module):
     dtype: jnp.dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array, skip: jax.Array | None, size: tuple[int, int]) -> jax.Array:
+    def __call__(
+        self,
+        x: jax.Array,
+        skip: jax.Array | None,
+        size: tuple[int, int],
+        upsample: bool = True,
+    ) -> jax.Array:
+        """`upsample=False` stops before the resize and `out_conv` (the tiled
+        tail does them strip by strip)."""
         if skip is not None:
             x = x + ResidualConvUnit(self.features, self.dtype, name="res1")(skip)
         x = ResidualConvUnit(self.features, self.dtype, name="res2")(x)
+        if not upsample:
+            return x
         x = _resize(x, size)
         return _conv(self.features, 1, self.dtype, "out_conv")(x)
 
@@ -102,6 +177,10 @@ class DPT(nn.Module):
     init_disparity: float = 0.05
     output: str = "positive"  # one of OUTPUTS
     negative_range: float = 0.25  # a of "signed"
+    # Output pixels above which the full-resolution tail runs in strips of
+    # `tile_rows` rows (see the module docstring); 0: never.
+    tile_pixels: int = 0
+    tile_rows: int = 128
     dtype: jnp.dtype = jnp.float32
 
     def _signed_range(self) -> float:
@@ -141,28 +220,67 @@ class DPT(nn.Module):
         path = FusionBlock(self.features, self.dtype, name="fusion_2")(path, feats[2], sizes[1])
         path = FusionBlock(self.features, self.dtype, name="fusion_1")(path, feats[1], sizes[0])
         size0 = (2 * sizes[0][0], 2 * sizes[0][1])
-        path = FusionBlock(self.features, self.dtype, name="fusion_0")(path, feats[0], size0)
-
-        x = _conv(self.features // 2, 3, self.dtype, "head_conv1")(path)
-        x = _resize(x, (h * self.patch_size, w * self.patch_size))
-        x = nn.relu(_conv(32, 3, self.dtype, "head_conv2")(x))
-        # Start near `init_disparity` * W: sigmoid(0) * W = W/2 would be a poor start.
-        # Signed: (1 + a) s - a = init at s = (init + a) / (1 + a); with a = 0
-        # this is init itself, so "positive" keeps the paper's bias exactly.
+        out_hw = (h * self.patch_size, w * self.patch_size)
         a = self._signed_range()
-        start = (self.init_disparity + a) / (1 + a)
-        logit = float(np.log(start / (1 - start)))
-        x = nn.Conv(
-            1,
-            (1, 1),
-            dtype=self.dtype,
-            kernel_init=nn.with_logical_partitioning(
-                nn.initializers.normal(1e-3), (None, None, "conv_in", "conv_out")
-            ),
-            bias_init=nn.with_logical_partitioning(nn.initializers.constant(logit), ("conv_out",)),
-            name="head_conv3",
-        )(x)
-        normalised = jax.nn.sigmoid(x[..., 0].astype(jnp.float32))
+        fusion_0 = FusionBlock(self.features, self.dtype, name="fusion_0")
+        if self._tiled(out_hw):
+            x = fusion_0(path, feats[0], size0, upsample=False)
+            normalised = self._tiled_tail(x, size0, out_hw)
+        else:
+            path = fusion_0(path, feats[0], size0)
+            x = _conv(self.features // 2, 3, self.dtype, "head_conv1")(path)
+            x = _resize(x, out_hw)
+            x = nn.relu(_conv(32, 3, self.dtype, "head_conv2")(x))
+            # Start near `init_disparity` * W: sigmoid(0) * W = W/2 would be a poor start.
+            # Signed: (1 + a) s - a = init at s = (init + a) / (1 + a); with a = 0
+            # this is init itself, so "positive" keeps the paper's bias exactly.
+            start = (self.init_disparity + a) / (1 + a)
+            logit = float(np.log(start / (1 - start)))
+            x = nn.Conv(
+                1,
+                (1, 1),
+                dtype=self.dtype,
+                kernel_init=nn.with_logical_partitioning(
+                    nn.initializers.normal(1e-3), (None, None, "conv_in", "conv_out")
+                ),
+                bias_init=nn.with_logical_partitioning(
+                    nn.initializers.constant(logit), ("conv_out",)
+                ),
+                name="head_conv3",
+            )(x)
+            normalised = jax.nn.sigmoid(x[..., 0].astype(jnp.float32))
         if self.output == "signed":
             normalised = (1 + a) * normalised - a
         return normalised
+
+    def _tiled(self, out_hw: tuple[int, int]) -> bool:
+        # Init always builds the untiled graph, which creates every parameter.
+        big = 0 < self.tile_pixels < out_hw[0] * out_hw[1]
+        return big and not self.is_initializing()
+
+    def _tiled_tail(
+        self, x: jax.Array, size0: tuple[int, int], out_hw: tuple[int, int]
+    ) -> jax.Array:
+        """fusion_0's resize and out_conv, head_conv1, the resize to `out_hw` and
+        head_conv2/3, in row strips: x (B, h4, w4, F) -> (B, H, W) in (0, 1)."""
+        params = self.variables["params"]
+        out_conv = params["fusion_0"]["out_conv"]
+        conv1, conv2, conv3 = (params[f"head_conv{i}"] for i in (1, 2, 3))
+        s, dtype = self.tile_rows, self.dtype
+        halo = jnp.arange(s + 2, dtype=jnp.int32) - 1  # rows a 3x3 conv reads for s rows
+
+        def head_input(start):  # s rows of head_conv1's output on the 8x grid
+            rows = start + halo
+            y = _conv_with(out_conv, _resize_rows(x, rows, size0), dtype)
+            inside = (rows >= 0) & (rows < size0[0])  # out_conv's bias is not padding
+            y = jnp.where(inside[None, :, None, None], y, jnp.zeros((), y.dtype))
+            return _conv_with(conv1, y, dtype, pad_rows=False)
+
+        head = _strips(head_input, size0[0], s)
+
+        def output(start):  # s rows of the normalised disparity
+            y = _resize_rows(head, start + halo, out_hw)
+            y = nn.relu(_conv_with(conv2, y, dtype, pad_rows=False))
+            return jax.nn.sigmoid(_conv_with(conv3, y, dtype)[..., 0].astype(jnp.float32))
+
+        return _strips(output, out_hw[0], s)

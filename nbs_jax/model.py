@@ -171,12 +171,17 @@ def build_model(config: ConfigDict, **overrides: Any) -> NBS:
         )
     if len(dec.out_channels) != 4:
         raise ConfigError(f"model.decoder.out_channels must have 4 entries, got {dec.out_channels}")
+    if int(dec.get("tile_rows", 128)) < 1:
+        raise ConfigError(f"model.decoder.tile_rows must be at least 1, got {dec.tile_rows}")
     decoder = DPT(
         features=dec.features,
         out_channels=tuple(dec.out_channels),
         patch_size=m.patch_size,
         init_disparity=dec.init_disparity,
         **decoder_output(dec),
+        # .get: configs saved before tiling existed get the default.
+        tile_pixels=int(dec.get("tile_pixels", 4_194_304)),
+        tile_rows=int(dec.get("tile_rows", 128)),
         dtype=encoder.dtype,
     )
     return NBS(

@@ -1,6 +1,7 @@
 """Predictor: sizes, the disparity scaling law, batching, input kinds, mono, errors."""
 
 import cv2
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ from helpers import TINY_MODEL, random_params
 
 from nbs_jax.checkpoint import save_checkpoint
 from nbs_jax.config import load_config
-from nbs_jax.data import io
+from nbs_jax.data import io, sizing
 from nbs_jax.errors import CheckpointError, ConfigError, DataError, InputError
 from nbs_jax.inference import Prediction, Predictor
 from nbs_jax.inference.predictor import as_rgb_float, model_forward
@@ -254,3 +255,59 @@ def test_errors_name_the_input(tmp_path):
         Predictor(width_oracle, {}, resolution=(30, 42), patch_size=14)
     with pytest.raises(ConfigError, match="resize_mode"):
         Predictor(width_oracle, {}, resolution=(28, 42), patch_size=14, resize_mode="crop")
+
+
+# --------------------------------------------------------------------------- native high resolution
+
+
+@pytest.mark.slow
+def test_input_resolution_runs_a_large_odd_size_on_its_own_token_grid(tmp_path):
+    """A tiny model at 407x561 (no multiple of 14): padded to 420x574, i.e.
+    30x41 patches, 2460 joint tokens, with the positional grid resampled to it,
+    the DPT tail in strips (tile_pixels lowered to reach it) and memory-linear
+    attention; the result equals the model called directly on the padded pair,
+    cropped back."""
+    config = load_config(
+        "nbs_tiny",
+        [*TINY, "model.decoder.tile_pixels=100000", "model.decoder.tile_rows=96"],
+    )
+    params = random_params(config)
+    save_checkpoint(tmp_path / "run", 1, params, config)
+    predictor = Predictor.from_checkpoint(tmp_path / "run", resolution="input")
+    assert predictor.resolution is None
+    h, w = 407, 561
+    left, right = images(h, w, seed=3)
+    result = predictor(left, right)
+    assert result.disparity.shape == result.valid.shape == (h, w)
+    assert np.isfinite(result.disparity).all() and result.valid.all()
+    assert list(predictor._compiled) == [(1, 420, 574, 3)]
+
+    plan = sizing.fit_to((h, w), (420, 574), "pad")
+    assert (plan.top, plan.left) == (6, 6)
+    x, y = (sizing.apply(plan, im.astype(np.float32) / 255)[None] for im in (left, right))
+    untiled = load_config("nbs_tiny", [*TINY, "model.decoder.tile_pixels=0"])
+    for cfg in (config, untiled):  # the same padded call, with and without the strips
+        direct = jax.jit(model_forward(cfg, attention="rows"))(params, x, y)
+        direct = np.asarray(direct)[0, plan.top : plan.top + h, plan.left : plan.left + w]
+        np.testing.assert_allclose(result.disparity, direct, rtol=1e-5, atol=1e-4)
+
+    # A second size in the same batch compiles its own executable; order is kept.
+    batched = Predictor.from_checkpoint(tmp_path / "run", resolution="input", batch_size=2)
+    small = images(30, 44, seed=4)
+    out = batched([left, small[0]], [right, small[1]])
+    assert [o.disparity.shape for o in out] == [(h, w), (30, 44)]
+    np.testing.assert_allclose(out[0].disparity, result.disparity, rtol=1e-5, atol=1e-4)
+    assert sorted(batched._compiled) == [(2, 42, 56, 3), (2, 420, 574, 3)]
+
+
+def test_large_resolutions_get_a_memory_linear_attention():
+    from nbs_jax.inference.predictor import inference_attention
+
+    config = load_config("nbs_vitl_966x546")
+    assert config.model.attention == "xla"
+    assert inference_attention(config, None, None) is None  # 5382 tokens: the config's
+    assert inference_attention(config, (2170, 3850), None) == "rows"  # on CPU
+    assert inference_attention(config, "input", None) == "rows"
+    assert inference_attention(config, (2170, 3850), "xla") == "xla"  # asked for
+    blocked = load_config("nbs_vitl_966x546", ["model.attention=blocked"])
+    assert inference_attention(blocked, (2170, 3850), None) is None

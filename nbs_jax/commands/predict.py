@@ -234,10 +234,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="workdir, checkpoint root or step")
     parser.add_argument("-o", "--output", required=True, help="output folder")
     parser.add_argument("--config", help="check the checkpoint against this config file")
-    parser.add_argument("--resolution", help="native HxW (default: the checkpoint's)")
+    parser.add_argument(
+        "--resolution",
+        help="native HxW (default: the checkpoint's), or 'input': each pair at its own size, "
+        "padded to whole 14-px patches (e.g. 3840x2160 runs as 3850x2170) and cropped back",
+    )
     parser.add_argument("--resize-mode", default="resize", choices=("resize", "pad", "fit"))
     parser.add_argument("--dtype", choices=("fp32", "bf16", "fp16"), help="compute dtype")
-    parser.add_argument("--attention", choices=("xla", "blocked", "cudnn"))
+    parser.add_argument(
+        "--attention",
+        choices=("xla", "rows", "blocked", "auto", "cudnn"),
+        help="default: the checkpoint's; a checkpoint's 'xla' becomes 'rows' (CPU) or "
+        "'blocked' above 16k joint tokens or with --resolution input (memory linear in tokens)",
+    )
     parser.add_argument("--batch", type=int, default=1, help="pairs per compiled batch")
     parser.add_argument("--mono", action="store_true", help="zero the right image (monocular)")
     lr = parser.add_argument_group(
@@ -416,6 +425,14 @@ def lr_check_from(args: argparse.Namespace) -> LRCheck | None:
     )
 
 
+def _resolution(text: str | None) -> tuple[int, int] | str | None:
+    from nbs_jax.inference.predictor import INPUT
+
+    if text is None:
+        return None
+    return INPUT if text.lower() == INPUT else parse_resolution(text)
+
+
 def run(args: argparse.Namespace) -> int:
     from nbs_jax.config import load_config
     from nbs_jax.inference import Predictor
@@ -435,7 +452,7 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     predictor = Predictor.from_checkpoint(
         args.checkpoint,
-        resolution=parse_resolution(args.resolution) if args.resolution else None,
+        resolution=_resolution(args.resolution),
         dtype=args.dtype,
         attention=args.attention,
         batch_size=args.batch,

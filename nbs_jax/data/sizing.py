@@ -77,6 +77,13 @@ def fit_to(shape_hw: tuple[int, ...], native_hw: tuple[int, int], mode: str = "r
     return SizePlan(mode, (h, w), (nh, nw), (sh, sw), (nh - sh) // 2, (nw - sw) // 2)
 
 
+def patch_multiple(shape_hw: tuple[int, ...], patch: int) -> tuple[int, int]:
+    """The smallest (H, W) of whole patches holding `shape_hw`: a "pad" plan to it
+    runs an image at its own scale on its own token grid (2872x1984 -> 2884x1988)."""
+    h, w = _hw(shape_hw, "image size")
+    return -(-h // patch) * patch, -(-w // patch) * patch
+
+
 def _check(plan: SizePlan, array: np.ndarray, hw: tuple[int, int], what: str) -> None:
     if tuple(array.shape[:2]) != hw:
         raise InputError(f"{what} has size {tuple(array.shape[:2])}, the size plan expects {hw}")

@@ -10,12 +10,21 @@ while the device runs the current one.
     predictor = Predictor.from_checkpoint("runs/nbs", dtype="bf16")
     result = predictor("im0.png", "im1.png", calib="calib.txt")
     result.disparity, result.valid, result.depth, result.colored
+
+`resolution="input"` runs every pair at its own size instead: padded (edge
+replication) up to whole patches, 2872x1984 as 2884x1988 and 3840x2160 as
+3850x2170, with the positional grid resampled to that token grid as at any
+size, and cropped back. One executable is compiled per padded size. At such
+token counts the quadratic "xla" attention cannot run (85k tokens: 465 GB of
+scores), so `from_checkpoint` replaces a config's "xla" by a memory-linear
+one there (`memory_linear_attention`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
+import logging
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -37,6 +46,12 @@ CalibLike = Mapping[str, float] | str | Path | None
 
 RESIZE_MODES = sizing.MODES  # "resize", "pad" (centre pad/crop), "fit" (letterbox)
 COLOR_PERCENTILES = (2.0, 98.0)
+INPUT = "input"  # resolution: each pair at its own size, padded to whole patches
+# Joint tokens above which a config's "xla" attention is replaced at inference
+# (16k: (heads, N, N) fp32 scores of 16 GiB for ViT-L).
+XLA_MAX_TOKENS = 16384
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
@@ -56,6 +71,36 @@ class Prediction:
 
 
 # --------------------------------------------------------------------------- model
+
+
+def memory_linear_attention() -> str:
+    """The attention whose memory is linear in tokens for this backend: "rows"
+    on CPU (exact, the faster there), "blocked" elsewhere."""
+    return "rows" if jax.default_backend() == "cpu" else "blocked"
+
+
+def inference_attention(
+    config: ConfigDict, resolution: Sequence[int] | str | None, attention: str | None
+) -> str | None:
+    """`attention` if given; else the config's, unless that is "xla" and the
+    resolution is "input" or gives more than XLA_MAX_TOKENS joint tokens, where
+    it is `memory_linear_attention()` (logged)."""
+    if attention is not None or config.model.attention != "xla":
+        return attention
+    if resolution == INPUT:
+        tokens = None
+    else:
+        h, w = parse_resolution(resolution or tuple(config.resolution))
+        tokens = 2 * (h // config.model.patch_size) * (w // config.model.patch_size)
+        if tokens <= XLA_MAX_TOKENS:
+            return None
+    chosen = memory_linear_attention()
+    log.info(
+        "attention %r instead of the config's 'xla' (%s), whose scores grow as tokens^2",
+        chosen,
+        "per-input resolution" if tokens is None else f"{tokens} joint tokens",
+    )
+    return chosen
 
 
 def check_resolution(resolution: Sequence[int] | str, patch_size: int) -> tuple[int, int]:
@@ -186,7 +231,9 @@ class Predictor:
 
     `apply_fn(params, left, right)` maps float32 (B, H, W, 3) images in [0, 1]
     at `resolution` to (B, H, W) disparity in pixels; `from_checkpoint` builds
-    it from a trained model, tests pass an oracle.
+    it from a trained model, tests pass an oracle. `resolution="input"` runs each
+    pair at its own size padded up to whole patches ("pad" mode, whatever
+    `resize_mode` says), one executable per padded size.
     """
 
     def __init__(
@@ -205,7 +252,8 @@ class Predictor:
             raise ConfigError(f"resize_mode must be one of {RESIZE_MODES}, got {resize_mode!r}")
         if batch_size < 1:
             raise ConfigError(f"batch_size must be at least 1, got {batch_size}")
-        self.resolution = check_resolution(resolution, patch_size)
+        # None: per input (resolution "input").
+        self.resolution = None if resolution == INPUT else check_resolution(resolution, patch_size)
         self.patch_size = patch_size
         self.batch_size = batch_size
         self.resize_mode = resize_mode
@@ -233,8 +281,11 @@ class Predictor:
     ) -> Predictor:
         """A predictor for a checkpoint (workdir, checkpoint root or step directory).
 
-        `resolution` defaults to the config's native one; `dtype` ("fp32", "bf16",
-        "fp16") and `attention` ("xla", "blocked", "cudnn") to the config's.
+        `resolution` defaults to the config's native one ("input": each pair's
+        own, padded to whole patches); `dtype` ("fp32", "bf16", "fp16") and
+        `attention` ("xla", "rows", "blocked", "auto", "cudnn") to the config's,
+        except that a config's "xla" becomes a memory-linear attention past
+        XLA_MAX_TOKENS joint tokens (`inference_attention`).
         A given `config` must match the checkpoint's parameters. `lr_check`
         (True or an `LRCheck`) adds the right view's disparity, a confidence
         and an occlusion mask to every prediction.
@@ -242,6 +293,7 @@ class Predictor:
         from nbs_jax.checkpoint import load_checkpoint
 
         config, params = load_checkpoint(path, config)
+        attention = inference_attention(config, resolution, attention)
         if (attention or config.model.attention) == "cudnn" and jax.default_backend() != "gpu":
             raise ConfigError(f"attention 'cudnn' needs a GPU; jax runs on {jax.default_backend()}")
         return cls(
@@ -292,7 +344,10 @@ class Predictor:
         p = self.patch_size
         if h < p or w < p:
             raise InputError(f"{left_name}: image {w}x{h} is smaller than one {p}x{p} patch")
-        plan = sizing.fit_to(left.shape, self.resolution, self.resize_mode)
+        if self.resolution is None:
+            plan = sizing.fit_to(left.shape, sizing.patch_multiple(left.shape, p), "pad")
+        else:
+            plan = sizing.fit_to(left.shape, self.resolution, self.resize_mode)
         return _Pair(sizing.apply(plan, left), sizing.apply(plan, right), plan, calib)
 
     def _finish(
@@ -358,20 +413,23 @@ class Predictor:
         """
         if mono and self.lr_check:
             raise InputError("the left-right check compares two views; mono=True has one")
-        pending: tuple[list[_Pair], Any] | None = None
+        pending: list[tuple[list[_Pair], Any]] = []
         for index, chunk in enumerate(_batched(pairs, self.batch_size)):
             prepared = [
                 self._prepare(left, right, load_calib(calib), index * self.batch_size + i, mono)
                 for i, (left, right, calib) in enumerate(chunk)
             ]
-            out = self.forward(
-                np.stack([p.left for p in prepared]), np.stack([p.right for p in prepared])
-            )
-            if pending is not None:
-                yield from self._collect(*pending)
-            pending = (prepared, out)
-        if pending is not None:
-            yield from self._collect(*pending)
+            # One call per run of equal native sizes (all of them at a fixed resolution).
+            dispatched = []
+            for _, run in itertools.groupby(prepared, key=lambda p: p.left.shape):
+                run = list(run)
+                lefts, rights = np.stack([p.left for p in run]), np.stack([p.right for p in run])
+                dispatched.append((run, self.forward(lefts, rights)))
+            for done in pending:
+                yield from self._collect(*done)
+            pending = dispatched
+        for done in pending:
+            yield from self._collect(*done)
 
     def _collect(self, chunk: list[_Pair], out: Any) -> list[Prediction]:
         out = jax.device_get(out)  # waits for the device
