@@ -460,6 +460,12 @@ def run(args: argparse.Namespace) -> int:
         config=load_config(args.config) if args.config else None,
         lr_check=lr_check or False,
     )
+    native = (
+        "each input's size padded to whole patches"
+        if predictor.resolution is None
+        else "x".join(map(str, predictor.resolution[::-1]))
+    )
+    print(f"nbs predict: native {native}, {predictor.attention} attention", file=sys.stderr)
     start = time.perf_counter()
     if stereo is not None:
         from nbs_jax.inference.rectify import iter_unrectified

@@ -266,6 +266,7 @@ class Predictor:
         self.lr_check = LRCheck() if lr_check is True else (lr_check or None)
         self._jitted = jax.jit(mirrored_pass(apply_fn) if self.lr_check else apply_fn)
         self._compiled: dict[tuple[int, ...], Any] = {}
+        self.attention: str | None = None  # the implementation, where from_checkpoint knows it
 
     @classmethod
     def from_checkpoint(
@@ -296,7 +297,7 @@ class Predictor:
         attention = inference_attention(config, resolution, attention)
         if (attention or config.model.attention) == "cudnn" and jax.default_backend() != "gpu":
             raise ConfigError(f"attention 'cudnn' needs a GPU; jax runs on {jax.default_backend()}")
-        return cls(
+        predictor = cls(
             model_forward(config, dtype=dtype, attention=attention),
             params,
             resolution=resolution or tuple(config.resolution),
@@ -306,6 +307,8 @@ class Predictor:
             config=config,
             lr_check=lr_check,
         )
+        predictor.attention = attention or config.model.attention
+        return predictor
 
     # ------------------------------------------------------------------ compiled forward
 
