@@ -11,7 +11,7 @@ shape. They agree numerically, forward and backward (tests/test_attention.py):
   of keys and the same arithmetic as "xla". Exact, and no (Nq, Nk) buffer is
   ever allocated; meant for CPU (`benchmarks/model_cost.py --breakdown` times
   every implementation on NBS-L's local and global shapes).
-- "blocked": online softmax over key blocks inside a map over query blocks,
+- "blocked": online softmax over key blocks inside a loop over query blocks,
   in pure JAX. Peak memory is O(Nq_block * Nk_block) per head instead of
   O(Nq * Nk); the key step is rematerialised so that its backward pass does
   not store every block's scores.

@@ -263,7 +263,7 @@ class DPT(nn.Module):
     ) -> jax.Array:
         """fusion_0's resize and out_conv, head_conv1, the resize to `out_hw` and
         head_conv2/3, in row strips: x (B, h4, w4, F) -> (B, H, W) in (0, 1)."""
-        params = self.variables["params"]
+        params = nn.unbox(self.variables["params"])  # in case they come boxed
         out_conv = params["fusion_0"]["out_conv"]
         conv1, conv2, conv3 = (params[f"head_conv{i}"] for i in (1, 2, 3))
         s, dtype = self.tile_rows, self.dtype

@@ -146,6 +146,20 @@ def test_blocked_attention_model_equals_xla_model(tiny):
     )
 
 
+def test_decoder_strips_equal_the_whole_tail(tiny):
+    """Past tile_pixels the DPT's full-resolution tail runs in row strips with a
+    halo; strips that divide neither the 8x grid's 32 rows nor the output's 56
+    give the map of the whole tail."""
+    config, model, params = tiny
+    left, right = images((1, 56, 84, 3))
+    strips = build_model(tiny_config("model.decoder.tile_pixels=1", "model.decoder.tile_rows=12"))
+    assert strips.decoder.tile_pixels == 1
+    assert model.decoder.tile_pixels == 4_194_304  # the default, 2048^2: not tiled here
+    expected = jax.jit(model.apply)({"params": params}, left, right)
+    tiled = jax.jit(strips.apply)({"params": params}, left, right)
+    np.testing.assert_allclose(np.asarray(tiled), np.asarray(expected), rtol=1e-6, atol=1e-5)
+
+
 def test_remat_gives_the_same_gradients(tiny):
     config, model, params = tiny
     left, right = images((1, 28, 42, 3))

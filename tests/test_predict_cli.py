@@ -181,3 +181,14 @@ def test_errors_name_the_file(checkpoint, tmp_path, capsys):
     assert "does not match the model of its config" in capsys.readouterr().err
     assert main([*base[:2], str(tmp_path / "nowhere"), *base[3:], str(tmp_path / "a")]) == 2
     assert "checkpoint path does not exist" in capsys.readouterr().err
+
+
+def test_resolution_argument():
+    from nbs_jax.commands.predict import _resolution
+    from nbs_jax.errors import ConfigError
+
+    assert _resolution(None) is None
+    assert _resolution("input") == _resolution("INPUT") == "input"
+    assert _resolution("1988x2884") == (1988, 2884)
+    with pytest.raises(ConfigError, match="not of the form HxW"):
+        _resolution("native")

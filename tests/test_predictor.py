@@ -281,23 +281,25 @@ def test_input_resolution_runs_a_large_odd_size_on_its_own_token_grid(tmp_path):
     assert result.disparity.shape == result.valid.shape == (h, w)
     assert np.isfinite(result.disparity).all() and result.valid.all()
     assert list(predictor._compiled) == [(1, 420, 574, 3)]
+    with pytest.raises(InputError, match=r"differ in size: left image #0 is 561x407, .* 560x407"):
+        predictor(left, right[:, :-1])
 
     plan = sizing.fit_to((h, w), (420, 574), "pad")
     assert (plan.top, plan.left) == (6, 6)
     x, y = (sizing.apply(plan, im.astype(np.float32) / 255)[None] for im in (left, right))
+    # The direct call without the strips: the same numbers (tests/test_model.py
+    # compares the two paths at several sizes).
     untiled = load_config("nbs_tiny", [*TINY, "model.decoder.tile_pixels=0"])
-    for cfg in (config, untiled):  # the same padded call, with and without the strips
-        direct = jax.jit(model_forward(cfg, attention="rows"))(params, x, y)
-        direct = np.asarray(direct)[0, plan.top : plan.top + h, plan.left : plan.left + w]
-        np.testing.assert_allclose(result.disparity, direct, rtol=1e-5, atol=1e-4)
+    direct = jax.jit(model_forward(untiled, attention="rows"))(params, x, y)
+    direct = np.asarray(direct)[0, plan.top : plan.top + h, plan.left : plan.left + w]
+    np.testing.assert_allclose(result.disparity, direct, rtol=1e-5, atol=1e-4)
 
-    # A second size in the same batch compiles its own executable; order is kept.
+    # Pairs of two sizes in one batch run size by size, in order.
     batched = Predictor.from_checkpoint(tmp_path / "run", resolution="input", batch_size=2)
-    small = images(30, 44, seed=4)
-    out = batched([left, small[0]], [right, small[1]])
-    assert [o.disparity.shape for o in out] == [(h, w), (30, 44)]
-    np.testing.assert_allclose(out[0].disparity, result.disparity, rtol=1e-5, atol=1e-4)
-    assert sorted(batched._compiled) == [(2, 42, 56, 3), (2, 420, 574, 3)]
+    pairs = [images(30, 44, seed=4), images(23, 37, seed=5), images(31, 45, seed=6)]
+    out = batched([p[0] for p in pairs], [p[1] for p in pairs])
+    assert [o.disparity.shape for o in out] == [(30, 44), (23, 37), (31, 45)]
+    assert sorted(batched._compiled) == [(2, 28, 42, 3), (2, 42, 56, 3)]  # padded batches
 
 
 def test_large_resolutions_get_a_memory_linear_attention():
