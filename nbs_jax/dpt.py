@@ -17,10 +17,10 @@ High resolutions (`tile_pixels`): the last fusion block's x2 upsampling and
 the head run at 8x the patch grid and at full resolution, with 128-256
 channels: at 3840x2160 one such map is 2.6-4 GiB in fp32, and they held most
 of the forward's peak. Past `tile_pixels` output pixels that tail is computed
-in strips of `tile_rows` rows (two `lax.map`s: the 8x map, then the output),
+in strips of `tile_rows` rows (two loops: the 8x map, then the output),
 each with the one-row halo its 3x3 convolution needs, so only the 8x map at
 128 channels is ever whole. The arithmetic of every pixel is the one of the
-untiled path (outputs agree to float rounding); below the threshold the
+untiled path (equal outputs in tests/test_model.py); below the threshold the
 untiled graph runs, unchanged.
 """
 
