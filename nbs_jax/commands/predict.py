@@ -44,6 +44,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from tqdm import tqdm
 
+from nbs_jax.attention import IMPLEMENTATIONS
 from nbs_jax.config import parse_resolution
 from nbs_jax.errors import InputError
 
@@ -243,7 +244,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dtype", choices=("fp32", "bf16", "fp16"), help="compute dtype")
     parser.add_argument(
         "--attention",
-        choices=("xla", "rows", "blocked", "auto", "cudnn"),
+        choices=IMPLEMENTATIONS,
         help="default: the checkpoint's; a checkpoint's 'xla' becomes 'rows' (CPU) or "
         "'blocked' above 16k joint tokens or with --resolution input (memory linear in tokens)",
     )
