@@ -14,7 +14,13 @@ shape. They agree numerically, forward and backward (tests/test_attention.py):
 - "blocked": online softmax over key blocks inside a loop over query blocks,
   in pure JAX. Peak memory is O(Nq_block * Nk_block) per head instead of
   O(Nq * Nk); the key step is rematerialised so that its backward pass does
-  not store every block's scores.
+  not store every block's scores. Its backward still stores each key step's
+  running (acc, max, sum) for every query block, num_qb * num_kb * qb * D
+  floats per head: O(Nq * Nk / block), 10.4 GiB for one global layer of
+  ViT-L at 1932x1330. `remat_queries=True` (`model.attention_remat_queries`)
+  rematerialises each query block too, so those carries exist for one query
+  block at a time (O(Nk * D) per head), for one more attention forward in
+  the backward pass; outputs and gradients are unchanged.
 - "auto": "rows" when lowered for CPU, "xla" elsewhere (`lax.platform_dependent`,
   so a multi-platform `jax.export` carries both).
 - "cudnn": `jax.nn.dot_product_attention(implementation="cudnn")`, the
@@ -76,9 +82,17 @@ def _pad_to_multiple(x: jax.Array, axis: int, multiple: int) -> jax.Array:
 
 
 def blocked_attention(
-    q: jax.Array, k: jax.Array, v: jax.Array, *, block_size: int = 256
+    q: jax.Array,
+    k: jax.Array,
+    v: jax.Array,
+    *,
+    block_size: int = 256,
+    remat_queries: bool = False,
 ) -> jax.Array:
-    """Memory-efficient attention (Rabe & Staats 2021; FlashAttention's online softmax)."""
+    """Memory-efficient attention (Rabe & Staats 2021; FlashAttention's online softmax).
+
+    `remat_queries`: rematerialise each query block in the backward pass (see
+    the module docstring)."""
     b, nq, h, d = q.shape
     nk = k.shape[1]
     qb = min(block_size, nq)
@@ -120,6 +134,11 @@ def blocked_attention(
         )
         (acc, _, row_sum), _ = jax.lax.scan(key_step, init, (kblocks, vblocks, key_valid))
         return (acc / row_sum).astype(v.dtype)
+
+    if remat_queries:
+        # The outer loop then saves only each query block; its key loop's
+        # carries are rebuilt (and freed) one query block at a time.
+        query_block = jax.checkpoint(query_block)
 
     if q.dtype == v.dtype:
         # In place: block i of the result overwrites block i of q. A lax.map
@@ -385,13 +404,17 @@ def pallas_gpu_attention(
     return out[:, :nq]
 
 
-def get_attention(name: str, block_size: int = 256) -> AttentionFn:
+def get_attention(name: str, block_size: int = 256, remat_queries: bool = False) -> AttentionFn:
+    """The implementation `name`; `remat_queries` applies to "blocked" only (the
+    others store no per-block carries: "rows" rematerialises every tile)."""
     if name == "xla":
         return xla_attention
     if name == "rows":
         return functools.partial(rows_attention, block_size=block_size)
     if name == "blocked":
-        return functools.partial(blocked_attention, block_size=block_size)
+        return functools.partial(
+            blocked_attention, block_size=block_size, remat_queries=remat_queries
+        )
     if name == "auto":
         return functools.partial(auto_attention, block_size=block_size)
     if name == "cudnn":

@@ -56,6 +56,11 @@ def base_config() -> ConfigDict:
     c.model.attention_schedule = "nbs"
     c.model.attention = "xla"  # nbs_jax.attention.IMPLEMENTATIONS
     c.model.attention_block_size = 256  # key/query block for "blocked"; 256 is fastest on CPU
+    # "blocked" only: rematerialise each query block in the backward pass, so
+    # its key loop's carries are stored one query block at a time (10.4 GiB ->
+    # 0.1 GiB per global ViT-L layer at 1932x1330) for one more attention
+    # forward per step. Same outputs and gradients (nbs_jax.attention).
+    c.model.attention_remat_queries = False
     c.model.dtype = "float32"  # compute dtype; params stay float32
     c.model.remat = False  # rematerialise each transformer block
     # What remat keeps for the backward pass (nbs_jax.vit.REMAT_POLICIES):

@@ -133,6 +133,8 @@ def attention_options(model_config: ConfigDict, **overrides: Any) -> AttentionOp
         rope=bool(model_config.rope),
         rope_base=float(model_config.rope_base),
         rope_values=bool(model_config.get("rope_values", False)),
+        # .get: configs saved before the key existed keep the old backward.
+        remat_queries=bool(model_config.get("attention_remat_queries", False)),
         **overrides,
     )
 

@@ -170,6 +170,9 @@ class AttentionOptions:
       capture_qk: sow the (post-RoPE, post-norm) q and k of global blocks into
         the "intermediates" collection, for the attention auxiliary loss and
         the routing diagnostic. Adds no parameter.
+      remat_queries: not a network option (outputs and gradients are the
+        same): `model.attention_remat_queries`, "blocked" attention's
+        backward-pass memory (nbs_jax.attention.blocked_attention).
     """
 
     mimetic_qk: float = 0.0
@@ -179,6 +182,7 @@ class AttentionOptions:
     rope_base: float = 100.0
     rope_values: bool = False
     capture_qk: bool = False
+    remat_queries: bool = False
 
 
 def _orthogonal_heads(key: jax.Array, width: int, num_heads: int, scale: float) -> jax.Array:
@@ -369,7 +373,7 @@ class Attention(nn.Module):
             k = layer_norm(self.dtype, "key_norm", use_bias=False)(k)
         if rope is not None:
             q, k = apply_rope(q, *rope), apply_rope(k, *rope)
-        attend = get_attention(self.attention, self.block_size)
+        attend = get_attention(self.attention, self.block_size, self.options.remat_queries)
         if tokens is None:
             if self.capture:
                 self.sow("intermediates", "qk", (q, k))

@@ -66,6 +66,42 @@ def test_gradients_equal_xla(name):
         np.testing.assert_allclose(g, want, rtol=1e-5, atol=1e-5)
 
 
+def _blocked_grads(q, k, v, cotangent, **kwargs):
+    f = functools.partial(blocked_attention, **kwargs)
+    return jax.jit(
+        jax.grad(lambda *a: (f(*a) * cotangent).sum(), argnums=(0, 1, 2))
+    )
+
+
+@pytest.mark.parametrize("nq,nk", [(70, 70), (20, 45)])
+def test_blocked_remat_queries_same_outputs_and_gradients(nq, nk):
+    q, k, v = qkv(2, nq, nk, 2, 8, seed=5)
+    cotangent = jax.random.normal(jax.random.key(8), q.shape)
+    f = functools.partial(blocked_attention, block_size=16)
+    np.testing.assert_array_equal(
+        jax.jit(functools.partial(f, remat_queries=True))(q, k, v), jax.jit(f)(q, k, v)
+    )
+    got = _blocked_grads(q, k, v, cotangent, block_size=16, remat_queries=True)(q, k, v)
+    want = _blocked_grads(q, k, v, cotangent, block_size=16)(q, k, v)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-6, atol=1e-6)
+
+
+def test_blocked_remat_queries_cuts_backward_memory():
+    # Without it the backward stores every query block's key-step carries:
+    # num_qb * num_kb * (B, H, qb, D + 2) floats, 1.3 MB here.
+    q, k, v = qkv(1, 1024, 1024, 2, 8, seed=6)
+    cotangent = jnp.ones_like(q)
+
+    def temp(remat):
+        fn = _blocked_grads(q, k, v, cotangent, block_size=64, remat_queries=remat)
+        return fn.lower(q, k, v).compile().memory_analysis().temp_size_in_bytes
+
+    stacked = 16 * 16 * 2 * 64 * 10 * 4
+    assert temp(False) > stacked
+    assert temp(True) < temp(False) - stacked // 2
+
+
 def test_matches_jax_reference():
     q, k, v = qkv(2, 17, 17, 2, 8, seed=2)
     ref = jax.nn.dot_product_attention(q, k, v, implementation="xla")
@@ -109,6 +145,7 @@ def test_get_attention_knows_every_implementation():
     }
     for name in IMPLEMENTATIONS:
         assert callable(get_attention(name, block_size=32))
+        assert callable(get_attention(name, block_size=32, remat_queries=True))
     q, k, v = qkv(1, 70, 70, 2, 8)
     np.testing.assert_allclose(
         get_attention("rows", block_size=16)(q, k, v), xla_attention(q, k, v), atol=1e-5
