@@ -107,6 +107,9 @@ def base_config() -> ConfigDict:
     # keeps 4K inference's peak down; 0 = never. Outputs agree to float rounding.
     c.model.decoder.tile_pixels = 4_194_304
     c.model.decoder.tile_rows = 128
+    # Rematerialise the DPT's fusion blocks and (untiled) head in the backward
+    # pass (nbs_jax.dpt): same parameters, outputs and gradients, less memory.
+    c.model.decoder.remat = False
 
     c.loss = ConfigDict()
     c.loss.gm_weight = 1.0  # paper: plain sum of L1 and gradient matching

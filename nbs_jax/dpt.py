@@ -22,10 +22,16 @@ each with the one-row halo its 3x3 convolution needs, so only the 8x map at
 128 channels is ever whole. The arithmetic of every pixel is the one of the
 untiled path (equal outputs in tests/test_model.py); below the threshold the
 untiled graph runs, unchanged.
+
+`remat` (`model.decoder.remat`, off by default) rematerialises each fusion
+block and the untiled head under `jax.checkpoint`: the backward pass keeps
+their inputs only and recomputes the full-resolution maps in between. The
+parameters, outputs and gradients are those of the plain decoder.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import flax.linen as nn
@@ -116,6 +122,16 @@ def _conv_with(params: dict, x: jax.Array, dtype, pad_rows: bool = True) -> jax.
     return y + bias.reshape(1, 1, 1, -1)
 
 
+def _head(params: dict, path: jax.Array, out_hw: tuple[int, int], dtype) -> jax.Array:
+    """The untiled head of `DPT` as a function of its parameters (head_conv1-3),
+    the same arithmetic: path (B, h4, w4, F) -> normalised (B, H, W) in (0, 1)."""
+    x = _conv_with(params["head_conv1"], path, dtype)
+    x = _resize(x, out_hw)
+    x = nn.relu(_conv_with(params["head_conv2"], x, dtype))
+    x = _conv_with(params["head_conv3"], x, dtype)
+    return jax.nn.sigmoid(x[..., 0].astype(jnp.float32))
+
+
 def _strips(fn, n_rows: int, strip: int) -> jax.Array:
     """fn(first_row) -> (B, strip, ...) over ceil(n_rows / strip) strips, one at
     a time, joined on axis 1 and cut to n_rows.
@@ -181,6 +197,7 @@ class DPT(nn.Module):
     # `tile_rows` rows (see the module docstring); 0: never.
     tile_pixels: int = 0
     tile_rows: int = 128
+    remat: bool = False  # rematerialise the fusion blocks and the head (docstring)
     dtype: jnp.dtype = jnp.float32
 
     def _signed_range(self) -> float:
@@ -215,19 +232,29 @@ class DPT(nn.Module):
                 x = _conv(ch, 3, self.dtype, f"resize_{i}", stride=2)(x)
             feats.append(_conv(self.features, 3, self.dtype, f"layer_rn_{i}", bias=False)(x))
 
-        sizes = [f.shape[1:3] for f in feats]
-        path = FusionBlock(self.features, self.dtype, name="fusion_3")(feats[3], None, sizes[2])
-        path = FusionBlock(self.features, self.dtype, name="fusion_2")(path, feats[2], sizes[1])
-        path = FusionBlock(self.features, self.dtype, name="fusion_1")(path, feats[1], sizes[0])
+        sizes = [tuple(f.shape[1:3]) for f in feats]
+        # nn.remat keeps each block's name, hence the parameter tree; size and
+        # upsample (arguments 3 and 4, self counted) are static.
+        fusion = nn.remat(FusionBlock, static_argnums=(3, 4)) if self.remat else FusionBlock
+        path = fusion(self.features, self.dtype, name="fusion_3")(feats[3], None, sizes[2], True)
+        path = fusion(self.features, self.dtype, name="fusion_2")(path, feats[2], sizes[1], True)
+        path = fusion(self.features, self.dtype, name="fusion_1")(path, feats[1], sizes[0], True)
         size0 = (2 * sizes[0][0], 2 * sizes[0][1])
         out_hw = (h * self.patch_size, w * self.patch_size)
         a = self._signed_range()
-        fusion_0 = FusionBlock(self.features, self.dtype, name="fusion_0")
+        fusion_0 = fusion(self.features, self.dtype, name="fusion_0")
         if self._tiled(out_hw):
-            x = fusion_0(path, feats[0], size0, upsample=False)
+            x = fusion_0(path, feats[0], size0, False)
             normalised = self._tiled_tail(x, size0, out_hw)
+        elif self.remat and not self.is_initializing():
+            # Init builds the plain head below, which creates its parameters.
+            path = fusion_0(path, feats[0], size0, True)
+            params = nn.unbox(self.variables["params"])
+            head = {f"head_conv{i}": params[f"head_conv{i}"] for i in (1, 2, 3)}
+            tail = jax.checkpoint(functools.partial(_head, out_hw=out_hw, dtype=self.dtype))
+            normalised = tail(head, path)
         else:
-            path = fusion_0(path, feats[0], size0)
+            path = fusion_0(path, feats[0], size0, True)
             x = _conv(self.features // 2, 3, self.dtype, "head_conv1")(path)
             x = _resize(x, out_hw)
             x = nn.relu(_conv(32, 3, self.dtype, "head_conv2")(x))

@@ -187,6 +187,7 @@ def build_model(config: ConfigDict, **overrides: Any) -> NBS:
         # .get: configs saved before tiling existed get the default.
         tile_pixels=int(dec.get("tile_pixels", 4_194_304)),
         tile_rows=int(dec.get("tile_rows", 128)),
+        remat=bool(dec.get("remat", False)),
         dtype=encoder.dtype,
     )
     return NBS(

@@ -68,9 +68,7 @@ def test_gradients_equal_xla(name):
 
 def _blocked_grads(q, k, v, cotangent, **kwargs):
     f = functools.partial(blocked_attention, **kwargs)
-    return jax.jit(
-        jax.grad(lambda *a: (f(*a) * cotangent).sum(), argnums=(0, 1, 2))
-    )
+    return jax.jit(jax.grad(lambda *a: (f(*a) * cotangent).sum(), argnums=(0, 1, 2)))
 
 
 @pytest.mark.parametrize("nq,nk", [(70, 70), (20, 45)])

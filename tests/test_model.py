@@ -174,6 +174,29 @@ def test_remat_gives_the_same_gradients(tiny):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.parametrize("extra", [(), ("model.decoder.output=signed",)])
+def test_decoder_remat_same_params_outputs_and_gradients(tiny, extra):
+    """model.decoder.remat rematerialises the fusion blocks and the head: the
+    parameter tree, the outputs and the gradients are the plain decoder's."""
+    _, _, params = tiny
+    plain, remat = (
+        build_model(tiny_config(*extra, f"model.decoder.remat={on}")) for on in (False, True)
+    )
+    assert remat.decoder.remat and not plain.decoder.remat
+    config = tiny_config(*extra, "model.decoder.remat=true")
+    shapes = jax.tree.map(jnp.shape, init_params(config, jax.random.key(0), remat))
+    assert shapes == jax.tree.map(jnp.shape, params)
+    left, right = images((1, 56, 84, 3), seed=3)
+    out = lambda m: jax.jit(m.apply)({"params": params}, left, right)
+    np.testing.assert_allclose(np.asarray(out(remat)), np.asarray(out(plain)), rtol=1e-6, atol=1e-6)
+    weights = jax.random.uniform(jax.random.key(4), left.shape[:3])
+    grads = lambda m: jax.jit(
+        jax.grad(lambda p: (m.apply({"params": p}, left, right) * weights).mean())
+    )(params)
+    for a, b in zip(jax.tree.leaves(grads(remat)), jax.tree.leaves(grads(plain)), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
 def test_schedules():
     assert global_layers("nbs", 24) == tuple(range(7, 24, 2))
     assert global_layers("da3", 24) == tuple(range(9, 24, 2))
