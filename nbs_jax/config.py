@@ -108,7 +108,9 @@ def base_config() -> ConfigDict:
     c.model.decoder.tile_pixels = 4_194_304
     c.model.decoder.tile_rows = 128
     # Rematerialise the DPT's fusion blocks and (untiled) head in the backward
-    # pass (nbs_jax.dpt): same parameters, outputs and gradients, less memory.
+    # pass (nbs_jax.dpt): same parameters, outputs and gradients. On XLA:CPU it
+    # saves nothing (the ViT-L 1932x1330 step: 21.8 -> 23.1 GiB, README); for
+    # backends that keep remat's barriers, not measured there.
     c.model.decoder.remat = False
 
     c.loss = ConfigDict()

@@ -26,7 +26,10 @@ untiled graph runs, unchanged.
 `remat` (`model.decoder.remat`, off by default) rematerialises each fusion
 block and the untiled head under `jax.checkpoint`: the backward pass keeps
 their inputs only and recomputes the full-resolution maps in between. The
-parameters, outputs and gradients are those of the plain decoder.
+parameters, outputs and gradients are those of the plain decoder. XLA:CPU
+drops remat's barriers outside loops, so there it saves nothing (the ViT-L
+1932x1330 train step's peak rises 21.8 -> 23.1 GiB); it is for backends that
+keep them, where it is not measured yet.
 """
 
 from __future__ import annotations

@@ -197,6 +197,13 @@ def test_decoder_remat_same_params_outputs_and_gradients(tiny, extra):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
 
 
+def test_attention_remat_queries_reaches_the_encoder():
+    # Off by default (the backward of every existing config is unchanged).
+    assert not build_model(tiny_config()).encoder.options.remat_queries
+    on = build_model(tiny_config("model.attention_remat_queries=true"))
+    assert on.encoder.options.remat_queries
+
+
 def test_schedules():
     assert global_layers("nbs", 24) == tuple(range(7, 24, 2))
     assert global_layers("da3", 24) == tuple(range(9, 24, 2))
