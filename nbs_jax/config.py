@@ -107,10 +107,11 @@ def base_config() -> ConfigDict:
     # keeps 4K inference's peak down; 0 = never. Outputs agree to float rounding.
     c.model.decoder.tile_pixels = 4_194_304
     c.model.decoder.tile_rows = 128
-    # Rematerialise the DPT's fusion blocks and (untiled) head in the backward
-    # pass (nbs_jax.dpt): same parameters, outputs and gradients. On XLA:CPU it
-    # saves nothing (the ViT-L 1932x1330 step: 21.8 -> 23.1 GiB, README); for
-    # backends that keep remat's barriers, not measured there.
+    # Rematerialise the DPT's fusion blocks and untiled head, or each strip of
+    # the tiled tail, in the backward pass (nbs_jax.dpt): same parameters,
+    # outputs and gradients. Measured on XLA:CPU (README): the strips' remat
+    # holds (4K, 16 sequence shards: 38.2 -> 27.2 GiB); untiled it saves
+    # nothing there (1932x1330: 21.8 -> 23.1 GiB), not measured on GPU/TPU.
     c.model.decoder.remat = False
 
     c.loss = ConfigDict()

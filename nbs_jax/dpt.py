@@ -24,12 +24,13 @@ untiled path (equal outputs in tests/test_model.py); below the threshold the
 untiled graph runs, unchanged.
 
 `remat` (`model.decoder.remat`, off by default) rematerialises each fusion
-block and the untiled head under `jax.checkpoint`: the backward pass keeps
-their inputs only and recomputes the full-resolution maps in between. The
-parameters, outputs and gradients are those of the plain decoder. XLA:CPU
-drops remat's barriers outside loops, so there it saves nothing (the ViT-L
-1932x1330 train step's peak rises 21.8 -> 23.1 GiB); it is for backends that
-keep them, where it is not measured yet.
+block and the untiled head, or each strip of the tiled tail, under
+`jax.checkpoint`: the backward pass keeps their inputs only and recomputes
+the full-resolution maps in between. The parameters, outputs and gradients
+are those of the plain decoder. XLA:CPU drops remat's barriers outside
+loops, so for the untiled decoder it saves nothing there (the ViT-L
+1932x1330 train step's peak rises 21.8 -> 23.1 GiB; not measured on
+backends that keep them); the strips are loop bodies, whose remat holds.
 """
 
 from __future__ import annotations
@@ -135,9 +136,12 @@ def _head(params: dict, path: jax.Array, out_hw: tuple[int, int], dtype) -> jax.
     return jax.nn.sigmoid(x[..., 0].astype(jnp.float32))
 
 
-def _strips(fn, n_rows: int, strip: int) -> jax.Array:
+def _strips(fn, n_rows: int, strip: int, remat: bool = False) -> jax.Array:
     """fn(first_row) -> (B, strip, ...) over ceil(n_rows / strip) strips, one at
-    a time, joined on axis 1 and cut to n_rows.
+    a time, joined on axis 1 and cut to n_rows. With `remat`, each strip is
+    rematerialised in the backward pass: the loop then stores no strip's
+    intermediates (without it, it stores them for every strip, as much as the
+    untiled tail).
 
     The loop writes into a buffer made of the first strip repeated, not a
     `lax.map`'s zero-initialised stack: XLA:CPU's scheduler hoists such a
@@ -145,6 +149,8 @@ def _strips(fn, n_rows: int, strip: int) -> jax.Array:
     through the whole encoder.
     """
     n = -(-n_rows // strip)
+    if remat:
+        fn = jax.checkpoint(fn)
     first = fn(jnp.int32(0))
     out = jnp.concatenate([first] * n, axis=1) if n > 1 else first
 
@@ -306,11 +312,11 @@ class DPT(nn.Module):
             y = jnp.where(inside[None, :, None, None], y, jnp.zeros((), y.dtype))
             return _conv_with(conv1, y, dtype, pad_rows=False)
 
-        head = _strips(head_input, size0[0], s)
+        head = _strips(head_input, size0[0], s, self.remat)
 
         def output(start):  # s rows of the normalised disparity
             y = _resize_rows(head, start + halo, out_hw)
             y = nn.relu(_conv_with(conv2, y, dtype, pad_rows=False))
             return jax.nn.sigmoid(_conv_with(conv3, y, dtype)[..., 0].astype(jnp.float32))
 
-        return _strips(output, out_hw[0], s)
+        return _strips(output, out_hw[0], s, self.remat)

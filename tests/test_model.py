@@ -174,10 +174,18 @@ def test_remat_gives_the_same_gradients(tiny):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
 
 
-@pytest.mark.parametrize("extra", [(), ("model.decoder.output=signed",)])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        (),
+        ("model.decoder.output=signed",),
+        ("model.decoder.tile_pixels=1", "model.decoder.tile_rows=12"),  # strips
+    ],
+)
 def test_decoder_remat_same_params_outputs_and_gradients(tiny, extra):
-    """model.decoder.remat rematerialises the fusion blocks and the head: the
-    parameter tree, the outputs and the gradients are the plain decoder's."""
+    """model.decoder.remat rematerialises the fusion blocks and the head (or
+    each strip of the tiled tail): the parameter tree, the outputs and the
+    gradients are the plain decoder's."""
     _, _, params = tiny
     plain, remat = (
         build_model(tiny_config(*extra, f"model.decoder.remat={on}")) for on in (False, True)
