@@ -56,6 +56,11 @@ def base_config() -> ConfigDict:
     c.model.attention_schedule = "nbs"
     c.model.attention = "xla"  # nbs_jax.attention.IMPLEMENTATIONS
     c.model.attention_block_size = 256  # key/query block for "blocked"; 256 is fastest on CPU
+    # "blocked" only: rematerialise each query block in the backward pass, so
+    # its key loop's carries are stored one query block at a time (10.4 GiB ->
+    # 0.1 GiB per global ViT-L layer at 1932x1330) for one more attention
+    # forward per step. Same outputs and gradients (nbs_jax.attention).
+    c.model.attention_remat_queries = False
     c.model.dtype = "float32"  # compute dtype; params stay float32
     c.model.remat = False  # rematerialise each transformer block
     # What remat keeps for the backward pass (nbs_jax.vit.REMAT_POLICIES):
@@ -102,6 +107,12 @@ def base_config() -> ConfigDict:
     # keeps 4K inference's peak down; 0 = never. Outputs agree to float rounding.
     c.model.decoder.tile_pixels = 4_194_304
     c.model.decoder.tile_rows = 128
+    # Rematerialise the DPT's fusion blocks and untiled head, or each strip of
+    # the tiled tail, in the backward pass (nbs_jax.dpt): same parameters,
+    # outputs and gradients. Measured on XLA:CPU (README): the strips' remat
+    # holds (4K, 16 sequence shards: 38.2 -> 27.2 GiB); untiled it saves
+    # nothing there (1932x1330: 21.8 -> 23.1 GiB), not measured on GPU/TPU.
+    c.model.decoder.remat = False
 
     c.loss = ConfigDict()
     c.loss.gm_weight = 1.0  # paper: plain sum of L1 and gradient matching

@@ -133,6 +133,8 @@ def attention_options(model_config: ConfigDict, **overrides: Any) -> AttentionOp
         rope=bool(model_config.rope),
         rope_base=float(model_config.rope_base),
         rope_values=bool(model_config.get("rope_values", False)),
+        # .get: configs saved before the key existed keep the old backward.
+        remat_queries=bool(model_config.get("attention_remat_queries", False)),
         **overrides,
     )
 
@@ -185,6 +187,7 @@ def build_model(config: ConfigDict, **overrides: Any) -> NBS:
         # .get: configs saved before tiling existed get the default.
         tile_pixels=int(dec.get("tile_pixels", 4_194_304)),
         tile_rows=int(dec.get("tile_rows", 128)),
+        remat=bool(dec.get("remat", False)),
         dtype=encoder.dtype,
     )
     return NBS(
