@@ -81,7 +81,9 @@ constant 2.70 px, StereoSGBM 1.07 px):
 - `loss.attention_aux.final_weight=0.1` (a floor that keeps the taught head
   routing: its cross-entropy stays ~1.15 instead of climbing to ~2.5): 1.59,
   within the spread of two runs of one config (1.60 and 1.66), so not kept;
-- `model.rope_values` on: 1.29 (0.478 x the constant predictor), the default.
+- `model.rope_values` on: 1.29 (0.478 x the constant predictor), the default;
+  with `--minutes 60`: 0.64 (0.60 x SGBM's EPE; 1.07 already at step 2400,
+  where the run without it was at 1.57).
 
 The `demo` section is read by `nbs_jax.demo` only: `minutes` is the budget the
 step count above was sized for (on 2 CPU cores). `--minutes M` rescales every
