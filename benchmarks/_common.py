@@ -1,4 +1,5 @@
-"""Helpers shared by the benchmarks: peak-memory probes (Linux /proc) and the matmul reference."""
+"""Helpers shared by the benchmarks: peak-memory probes (Linux /proc), the matmul
+reference, and the one-subprocess-per-case protocol of the compile-only ones."""
 
 
 def status_kib(field: str) -> int:
@@ -37,3 +38,40 @@ def matmul_flops_per_s(dtype: str = "float32", width: int = 1024, repeats: int =
         f(a, b).block_until_ready()
         times.append(time.perf_counter() - t)
     return 2 * m * k * n / statistics.median(times)
+
+
+def padded_wh(text: str, patch: int) -> tuple[int, int]:
+    """ "WxH" rounded up to whole patches, as nbs_jax.data.sizing pads an input
+    (3840x2160 runs as 3850x2170 with 14-px patches)."""
+    w, h = (int(v) for v in text.lower().split("x"))
+    return -(-w // patch) * patch, -(-h // patch) * patch
+
+
+def emit_row(row: dict) -> None:
+    """A child's result, on the line `run_child` reads back."""
+    import json
+
+    print("ROW " + json.dumps(row), flush=True)
+
+
+def run_child(cmd: list[str], env: dict[str, str], label: str) -> dict | None:
+    """Runs one case in a fresh process and returns its `emit_row` row; on
+    failure prints `label` with the tail of its output and returns None."""
+    import json
+    import subprocess
+
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    rows = [line[4:] for line in proc.stdout.splitlines() if line.startswith("ROW ")]
+    if proc.returncode or not rows:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+        print(f"{label}: failed: {' | '.join(tail)}", flush=True)
+        return None
+    return json.loads(rows[0])
+
+
+def append_jsonl(path: str | None, row: dict) -> None:
+    if path:
+        import json
+
+        with open(path, "a") as f:
+            f.write(json.dumps(row) + "\n")

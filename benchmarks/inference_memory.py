@@ -21,20 +21,15 @@ One fresh subprocess per case, one device, on the platform jax picks
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
 import sys
 import time
+
+from _common import append_jsonl, emit_row, padded_wh, run_child
 
 GIB = 1024**3
 CONFIG = "nbs_vitl_966x546"
 RESOLUTIONS = ("966x546", "1932x1330", "2872x1984", "3840x2160")
-
-
-def _wh(text: str) -> tuple[int, int]:
-    w, h = (int(v) for v in text.lower().split("x"))
-    return w, h
 
 
 def child(args: argparse.Namespace) -> None:
@@ -48,7 +43,7 @@ def child(args: argparse.Namespace) -> None:
 
     config = load_config(args.config, args.set)
     p = int(config.model.patch_size)
-    w, h = (-(-v // p) * p for v in _wh(args.resolution))
+    w, h = padded_wh(args.resolution, p)
     forward = model_forward(config, dtype=args.dtype, attention=args.attention)
     params = nn.unbox(abstract_params(config))
     image = jax.ShapeDtypeStruct((1, h, w, 3), jnp.float32)
@@ -76,7 +71,7 @@ def child(args: argparse.Namespace) -> None:
     }
     if args.buffers:
         row["largest_buffers"] = largest_buffers(compiled, args.buffers)
-    print("ROW " + json.dumps(row), flush=True)
+    emit_row(row)
 
 
 def largest_buffers(compiled, n: int) -> list[str]:
@@ -116,13 +111,7 @@ def run_case(resolution: str, dtype: str, args: argparse.Namespace) -> dict | No
         cmd += ["--buffers", str(args.buffers)]
     for item in args.set:
         cmd += ["--set", item]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    rows = [line[4:] for line in proc.stdout.splitlines() if line.startswith("ROW ")]
-    if proc.returncode or not rows:
-        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
-        print(f"{resolution:>10} {dtype:>5}: failed: {' | '.join(tail)}", flush=True)
-        return None
-    return json.loads(rows[0])
+    return run_child(cmd, env, f"{resolution:>10} {dtype:>5}")
 
 
 HEADER = (
@@ -169,9 +158,7 @@ def main() -> None:
             if row is None:
                 continue
             print_row(row)
-            if args.json:
-                with open(args.json, "a") as f:
-                    f.write(json.dumps(row) + "\n")
+            append_jsonl(args.json, row)
 
 
 if __name__ == "__main__":

@@ -28,11 +28,11 @@ Each row names its mesh.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
 import sys
 import time
+
+from _common import append_jsonl, emit_row, padded_wh, run_child
 
 GIB = 1024**3
 BASE = "stage2_highres_1932x1330"
@@ -45,11 +45,6 @@ def _sequence(text: str, devices: int) -> int:
     return int(shards.get(str(devices), 1))
 
 
-def _wh(text: str) -> tuple[int, int]:
-    w, h = (int(v) for v in text.lower().split("x"))
-    return w, h
-
-
 def child(args: argparse.Namespace) -> None:
     import jax
     from train_step import Case
@@ -59,7 +54,7 @@ def child(args: argparse.Namespace) -> None:
     # Sizes that are no multiple of the patch (2872x1984, 3840x2160) are padded
     # up to one, as nbs_jax.data.sizing pads an input image.
     p = int(load_config(args.config, args.set).model.patch_size)
-    w, h = (-(-v // p) * p for v in _wh(args.resolution))
+    w, h = padded_wh(args.resolution, p)
     devices = args.devices
     sequence = _sequence(args.sequence, devices)
     mesh = [f"mesh.fsdp={devices // sequence}", f"mesh.sequence={sequence}"]
@@ -93,7 +88,7 @@ def child(args: argparse.Namespace) -> None:
         "peak_gib": peak / GIB,
         "compile_s": compile_s,
     }
-    print("ROW " + json.dumps(row), flush=True)
+    emit_row(row)
 
 
 def run_case(resolution: str, devices: int, args: argparse.Namespace) -> dict | None:
@@ -107,13 +102,7 @@ def run_case(resolution: str, devices: int, args: argparse.Namespace) -> dict | 
            "--sequence", args.sequence]  # fmt: skip
     for item in args.set:
         cmd += ["--set", item]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
-    rows = [line[4:] for line in proc.stdout.splitlines() if line.startswith("ROW ")]
-    if proc.returncode or not rows:
-        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
-        print(f"{resolution:>10} {devices:>3} devices: failed: {' | '.join(tail)}", flush=True)
-        return None
-    return json.loads(rows[0])
+    return run_child(cmd, env, f"{resolution:>10} {devices:>3} devices")
 
 
 def print_row(r: dict) -> None:
@@ -157,9 +146,7 @@ def main() -> None:
             if row is None:
                 continue
             print_row(row)
-            if args.json:
-                with open(args.json, "a") as f:
-                    f.write(json.dumps(row) + "\n")
+            append_jsonl(args.json, row)
 
 
 if __name__ == "__main__":

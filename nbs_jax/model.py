@@ -124,7 +124,8 @@ def build_encoder(model_config: ConfigDict, **overrides: Any) -> Encoder:
 
 
 def attention_options(model_config: ConfigDict, **overrides: Any) -> AttentionOptions:
-    if model_config.get("rope_values", False) and not model_config.rope:
+    rope_values = bool(model_config.get("rope_values", False))
+    if rope_values and not model_config.rope:
         raise ConfigError("model.rope_values uses RoPE's tables: set model.rope=true")
     return AttentionOptions(
         mimetic_qk=float(model_config.init.mimetic_qk),
@@ -132,7 +133,7 @@ def attention_options(model_config: ConfigDict, **overrides: Any) -> AttentionOp
         qk_norm=bool(model_config.qk_norm),
         rope=bool(model_config.rope),
         rope_base=float(model_config.rope_base),
-        rope_values=bool(model_config.get("rope_values", False)),
+        rope_values=rope_values,
         # .get: configs saved before the key existed keep the old backward.
         remat_queries=bool(model_config.get("attention_remat_queries", False)),
         **overrides,

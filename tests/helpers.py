@@ -46,3 +46,16 @@ def random_params(config, seed=0):
         return (std * rng.standard_normal(leaf.shape)).astype(np.float32)
 
     return jax.tree_util.tree_map_with_path(draw, nn.unbox(abstract_params(config)))
+
+
+def random_batch(config, seed=0):
+    """A uint8 training batch of `config.train.batch_size` pairs at
+    `config.resolution`, disparities in [1, 12], 80 % of pixels valid."""
+    rng = np.random.default_rng(seed)
+    b, (h, w) = config.train.batch_size, config.resolution
+    return {
+        "left": rng.integers(0, 256, (b, h, w, 3), dtype=np.uint8),
+        "right": rng.integers(0, 256, (b, h, w, 3), dtype=np.uint8),
+        "disparity": rng.uniform(1, 12, (b, h, w)).astype(np.float32),
+        "valid": rng.uniform(size=(b, h, w)) > 0.2,
+    }

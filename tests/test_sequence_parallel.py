@@ -13,7 +13,7 @@ import flax.linen as nn
 import jax
 import numpy as np
 import pytest
-from helpers import TINY_MODEL, random_params
+from helpers import TINY_MODEL, random_batch, random_params
 
 from nbs_jax import sequence_parallel
 from nbs_jax.config import load_config
@@ -33,17 +33,6 @@ def _config(*overrides):
     return load_config("nbs_tiny", [*OVERRIDES, *overrides])
 
 
-def _batch(config, seed=0):
-    rng = np.random.default_rng(seed)
-    b, (h, w) = config.train.batch_size, config.resolution
-    return {
-        "left": rng.integers(0, 256, (b, h, w, 3), dtype=np.uint8),
-        "right": rng.integers(0, 256, (b, h, w, 3), dtype=np.uint8),
-        "disparity": rng.uniform(1, 12, (b, h, w)).astype(np.float32),
-        "valid": rng.uniform(size=(b, h, w)) > 0.2,
-    }
-
-
 def _loss_and_grads(config, params, devices):
     """Compiled value_and_grad of the training loss on a mesh of `devices`, and
     its result; params are laid out by the mesh rules (FSDP included)."""
@@ -58,7 +47,7 @@ def _loss_and_grads(config, params, devices):
         rules,
         config.mesh.fsdp_min_size,
     )
-    batch = jax.device_put(_batch(config), partitioning.batch_sharding(mesh, rules))
+    batch = jax.device_put(random_batch(config), partitioning.batch_sharding(mesh, rules))
 
     def fn(params, batch):
         with nn.logical_axis_rules(rules):

@@ -11,7 +11,7 @@ clipping, weight decay, the loss).
 import jax
 import numpy as np
 import pytest
-from helpers import TINY_MODEL
+from helpers import TINY_MODEL, random_batch
 from jax.sharding import PartitionSpec as P
 
 from nbs_jax.config import load_config
@@ -32,17 +32,6 @@ OVERRIDES = [
     "optim.total_steps=10",
     "optim.adamw.eps=1e-3",
 ]
-
-
-def _batch(config, seed=0):
-    rng = np.random.default_rng(seed)
-    b, (h, w) = config.train.batch_size, config.resolution
-    return {
-        "left": rng.integers(0, 256, (b, h, w, 3), dtype=np.uint8),
-        "right": rng.integers(0, 256, (b, h, w, 3), dtype=np.uint8),
-        "disparity": rng.uniform(1, 12, (b, h, w)).astype(np.float32),
-        "valid": rng.uniform(size=(b, h, w)) > 0.2,
-    }
 
 
 class Setup:
@@ -68,7 +57,7 @@ def reference():
     setup = Setup([], jax.devices()[:1])
     state = create_train_state(setup.model, setup.config, setup.tx, setup.shardings)
     initial = jax.device_get(state)
-    new_state, metrics = setup.step_fn()(state, _batch(setup.config))
+    new_state, metrics = setup.step_fn()(state, random_batch(setup.config))
     return initial, jax.device_get(new_state.params), jax.device_get(metrics)
 
 
@@ -97,7 +86,7 @@ def test_fsdp_tensor_mesh_matches_one_device(reference):
         query.shape[2],
     )
     assert _max_abs_diff(jax.device_get(state.params), reference[0].params) == 0.0
-    new_state, metrics = setup.step_fn()(state, _batch(setup.config))
+    new_state, metrics = setup.step_fn()(state, random_batch(setup.config))
     assert new_state.params["encoder"]["block_00"]["attn"]["query"]["kernel"].sharding.spec == P(
         "fsdp", "tensor", None
     )
@@ -111,7 +100,7 @@ def test_data_parallel_with_gradient_accumulation_matches_one_device(reference):
     setup = Setup(["train.microbatches=2"], jax.devices())
     assert dict(setup.mesh.shape) == {"data": 8, "fsdp": 1, "sequence": 1, "tensor": 1}
     state = jax.device_put(reference[0], setup.shardings)
-    new_state, metrics = setup.step_fn()(state, _batch(setup.config))
+    new_state, metrics = setup.step_fn()(state, random_batch(setup.config))
     _assert_same_step(reference, jax.device_get(new_state.params), jax.device_get(metrics))
 
 
@@ -122,7 +111,7 @@ def test_sequence_parallel_step_matches_one_device(reference):
     setup = Setup(["mesh.data=2", "mesh.sequence=4"], jax.devices())
     assert partitioning.token_shards(setup.mesh, setup.rules) == 4
     state = jax.device_put(reference[0], setup.shardings)
-    new_state, metrics = setup.step_fn()(state, _batch(setup.config))
+    new_state, metrics = setup.step_fn()(state, random_batch(setup.config))
     _assert_same_step(reference, jax.device_get(new_state.params), jax.device_get(metrics))
 
 
@@ -144,7 +133,7 @@ def test_scanned_layers_step_matches_unrolled():
     )
     stacked = jax.device_put(stacked, scanned.shardings)
 
-    batch = _batch(unrolled.config)
+    batch = random_batch(unrolled.config)
     new_u, metrics_u = unrolled.step_fn()(state, batch)
     new_s, metrics_s = scanned.step_fn()(stacked, batch)
     reference = (None, jax.device_get(new_u.params), jax.device_get(metrics_u))
