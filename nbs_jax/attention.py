@@ -72,13 +72,17 @@ def xla_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
     return out.astype(v.dtype).swapaxes(1, 2)
 
 
-def _pad_to_multiple(x: jax.Array, axis: int, multiple: int) -> jax.Array:
-    pad = -x.shape[axis] % multiple
-    if pad == 0:
+def _pad_axis(x: jax.Array, axis: int, size: int) -> jax.Array:
+    """x zero-padded at the end of `axis` to `size`."""
+    if x.shape[axis] == size:
         return x
     widths = [(0, 0)] * x.ndim
-    widths[axis] = (0, pad)
+    widths[axis] = (0, size - x.shape[axis])
     return jnp.pad(x, widths)
+
+
+def _pad_to_multiple(x: jax.Array, axis: int, multiple: int) -> jax.Array:
+    return _pad_axis(x, axis, -(-x.shape[axis] // multiple) * multiple)
 
 
 def blocked_attention(
@@ -230,12 +234,6 @@ def _require_backend(name: str) -> None:
             f"model.attention={name!r} needs a {REQUIRED_BACKEND[name].upper()}; jax runs on "
             f"{backend} (pass interpret=True to {name}_attention to emulate it on CPU)"
         )
-
-
-def _pad_axis(x: jax.Array, axis: int, size: int) -> jax.Array:
-    widths = [(0, 0)] * x.ndim
-    widths[axis] = (0, size - x.shape[axis])
-    return jnp.pad(x, widths)
 
 
 # The TPU kernel's key blocks must be multiples of its 128 lanes, and so must
