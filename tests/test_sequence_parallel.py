@@ -97,8 +97,9 @@ def _assert_close(loss, grads, ref_loss, ref_grads):
     [
         ("mesh.data=2", "mesh.sequence=4"),
         ("mesh.data=2", "mesh.fsdp=2", "mesh.sequence=2", "model.attention=blocked"),
+        ("mesh.data=2", "mesh.sequence=2", "mesh.tensor=2"),
     ],
-    ids=["data2_seq4", "data2_fsdp2_seq2_blocked"],
+    ids=["data2_seq4", "data2_fsdp2_seq2_blocked", "data2_seq2_tensor2"],
 )
 def test_sharded_loss_and_gradients_match_one_device(reference, overrides):
     params, ref_loss, ref_grads, ref_hlo = reference
@@ -112,11 +113,15 @@ def test_sharded_loss_and_gradients_match_one_device(reference, overrides):
     assert _square_scores(ref_hlo, 2 * TOKENS) and _square_scores(ref_hlo, TOKENS)
     assert _square_scores(hlo, 2 * TOKENS) == []
     assert _square_scores(hlo, TOKENS) == []
-    if config.model.attention == "xla":
+    if config.model.attention == "xla" and config.mesh.tensor == 1:
         # Per device (2 pairs of the batch of 4, 2 heads), a global layer's
         # scores are (2, 2, 2*12/4 queries, 22 keys), a local one's
         # (2 pairs x 2 views, 2, 12/4 queries, 11 keys).
         assert "f32[2,2,6,22]" in hlo and "f32[4,2,3,11]" in hlo
+    elif config.mesh.tensor == 2:
+        # Heads split over tensor too: one of the 2 heads per device, with
+        # 2*12/2 joint and 12/2 per-image queries on sequence=2.
+        assert "f32[2,1,12,22]" in hlo and "f32[4,1,6,11]" in hlo
 
 
 @pytest.mark.slow  # two compiles: ~47 s on the shared 2-core host, ~10 s of CPU

@@ -23,9 +23,11 @@ def _config(*overrides):
     return load_config("nbs_tiny", [*TINY_MODEL, *overrides])
 
 
-def _fake_devices(n, per_process):
+def _fake_devices(n, per_process, **attrs):
     return [
-        SimpleNamespace(id=i, process_index=i // per_process, platform="cpu", device_kind="cpu")
+        SimpleNamespace(
+            id=i, process_index=i // per_process, platform="cpu", device_kind="cpu", **attrs
+        )
         for i in range(n)
     ]
 
@@ -73,6 +75,17 @@ def test_hybrid_mesh_keeps_granules_contiguous():
         assert {d // 4 for d in ids[data_index].ravel()} == {data_index}
     with pytest.raises(ConfigError, match="slices/processes"):
         mesh_lib.device_grid(_config("mesh.dcn_fsdp=3").mesh, _fake_devices(8, per_process=4))
+
+
+def test_processes_of_one_slice_are_the_granules():
+    # Multi-process CPU gives every device slice_index 0: the DCN axis must
+    # still cross the processes (here the sequence axis, one half each).
+    config = _config("mesh.fsdp=2", "mesh.dcn_sequence=2")
+    grid = mesh_lib.device_grid(config.mesh, _fake_devices(8, per_process=4, slice_index=0))
+    ids = np.vectorize(lambda d: d.id)(grid)
+    assert ids.shape == (2, 2, 2, 1)
+    for half in range(2):
+        assert {d // 4 for d in ids[:, :, half].ravel()} == {half}
 
 
 def test_auto_rules_follow_the_mesh():

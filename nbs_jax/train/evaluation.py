@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import jax
 import numpy as np
 from jax.sharding import Mesh
 
@@ -74,19 +73,21 @@ class Evaluator:
         self.hw = tuple(int(v) for v in config.resolution)
         self.batch = int(config.eval.batch_size)
         shards = partitioning.batch_shards(mesh, rules)
-        processes = jax.process_count()
-        if self.batch < 1 or self.batch % shards or self.batch % processes:
+        if self.batch < 1 or self.batch % shards:
             raise ConfigError(
                 f"eval.batch_size {self.batch} must be a positive multiple of the mesh's "
-                f"{shards} batch shards and of the {processes} processes"
+                f"{shards} batch shards"
             )
+        # The slice of each batch this process feeds (shards divide the batch,
+        # so the slices do too).
+        self.slice, self.slices = partitioning.process_batch_slice(mesh, rules, self.batch)
         self.mesh = mesh
         self.sharding = partitioning.batch_sharding(mesh, rules)
         self.step = make_eval_step(model, mesh, rules, param_shardings)
 
     def _local_batch(self, first: int) -> dict[str, np.ndarray]:
-        per_process = self.batch // jax.process_count()
-        start = first + jax.process_index() * per_process
+        per_process = self.batch // self.slices
+        start = first + self.slice * per_process
         samples = [
             _native(self.source[i], self.hw) if i < len(self.source) else _empty(self.hw)
             for i in range(start, start + per_process)

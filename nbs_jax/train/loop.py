@@ -123,7 +123,10 @@ def train(config: ConfigDict, workdir: str | Path) -> TrainState:
     tx, schedules = build_optimizer(config, abstract_params(model, config))
     abstract, shardings = state_shardings(model, config, tx, mesh, rules)
 
-    data = build_train_iterator(config, jax.process_index(), jax.process_count())
+    # Processes that hold the same batch rows (a sequence or tensor axis over
+    # DCN) read the same samples.
+    data_slice = partitioning.process_batch_slice(mesh, rules, int(config.train.batch_size))
+    data = build_train_iterator(config, *data_slice)
     checkpoints = TrainCheckpointer(workdir, config)
     start = checkpoints.latest_step()
     notes = [mesh_lib.describe(mesh), f"rules {rules}"]

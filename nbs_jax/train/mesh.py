@@ -10,7 +10,8 @@ so a node's GPUs are contiguous along the last axes). For TPU multislice set
 `mesh.dcn_data=-1`: `mesh_utils.create_hybrid_device_mesh` then keeps the
 heavy collectives (fsdp all-gathers, tensor all-reduces) inside a slice and
 puts only the once-per-step gradient all-reduce of `data` on the slower DCN.
-Without slice indices (CPU, GPU) the granules of a hybrid mesh are processes.
+Without slice indices (GPU), or with one slice for all (multi-process CPU, one
+multi-host TPU slice), the granules of a hybrid mesh are processes.
 
 `sequence` (default 1) splits the encoder's tokens (nbs_jax.sequence_parallel):
 its all-gathers of keys and values run in every attention layer, so it sits
@@ -66,7 +67,9 @@ def _resolve(sizes: Sequence[int], total: int, keys: Sequence[str], what: str) -
 def _granules(devices: Sequence[jax.Device]) -> tuple[int, bool]:
     """Number of slices (TPU multislice) or else of processes, and which it was."""
     slices = {getattr(d, "slice_index", None) for d in devices}
-    if None not in slices:
+    # Multi-process CPU (and one multi-host slice) gives every device slice 0:
+    # then the processes are the granules.
+    if None not in slices and len(slices) > 1:
         return len(slices), False
     return len({d.process_index for d in devices}), True
 

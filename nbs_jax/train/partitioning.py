@@ -203,6 +203,29 @@ def batch_shards(mesh: Mesh, rules: Rules) -> int:
     return _axis_size(mesh, nn.logical_to_mesh_axes(("batch",), rules)[0])
 
 
+def process_batch_slice(mesh: Mesh, rules: Rules, global_batch: int) -> tuple[int, int]:
+    """(index, count): this process feeds slice `index` of the global batch cut
+    into `count` equal slices, the rows its devices hold.
+
+    `count` is the number of distinct row sets across processes, not the
+    process count: with the batch split over a DCN axis (`mesh.dcn_data`,
+    `mesh.dcn_fsdp`) every process holds its own rows, but when only
+    `mesh.dcn_sequence` or `mesh.dcn_tensor` crosses processes they all hold
+    the same rows, and must all read the same samples (count 1).
+    """
+    sharding = batch_sharding(mesh, rules)
+    rows: dict[int, set[int]] = {}
+    for device, index in sharding.devices_indices_map((global_batch,)).items():
+        rows.setdefault(device.process_index, set()).update(range(global_batch)[index[0]])
+    slices = sorted({frozenset(r) for r in rows.values()}, key=min)
+    if sum(len(r) for r in slices) != global_batch:
+        raise ConfigError(
+            f"the mesh {dict(mesh.shape)} gives processes overlapping but unequal parts of "
+            "the batch; put the DCN axes on data or fsdp"
+        )
+    return slices.index(frozenset(rows[jax.process_index()])), len(slices)
+
+
 def token_shards(mesh: Mesh, rules: Rules) -> int:
     """Number of ways the encoder's token axis ('length') is split (sequence parallelism)."""
     return _axis_size(mesh, nn.logical_to_mesh_axes(("length",), rules)[0])
