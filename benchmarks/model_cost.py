@@ -48,6 +48,9 @@ from _common import matmul_flops_per_s, reset_peak_rss, status_kib
 
 from nbs_jax._malloc import ENV_VAR, applied, release_free_memory, tune_malloc
 
+# The forward is the inference one, `nbs_jax.inference.predictor.model_forward`,
+# as Predictor and `nbs predict` run it (on CPU, the DPT tail in row strips).
+
 SIZES = {"S": "nbs_small", "B": "nbs_base", "L": "nbs_vitl_966x546"}
 
 
@@ -60,7 +63,7 @@ def _build(args: argparse.Namespace):
     from nbs_jax.model import build_model, dummy_inputs
 
     h, w = (int(v) for v in args.resolution.split("x"))
-    overrides = [f"resolution=({h}, {w})", f"model.attention={args.attention}"]
+    overrides = [f"resolution=({h}, {w})", f"model.attention={args.attention}", *args.set]
     config = load_config(SIZES[args.size], overrides)
     model = build_model(config)
     # Init inside jit: the weights are born on the device, with no host copy.
@@ -100,12 +103,12 @@ def child_forward(args: argparse.Namespace) -> dict:
     import jax
 
     from nbs_jax.cost import forward_cost
+    from nbs_jax.inference.predictor import model_forward
 
     config, model, params, left, right = _build(args)
     cost = forward_cost(config)
     t = time.perf_counter()
-    forward = jax.jit(lambda p, a, b: model.apply({"params": p}, a, b))
-    forward = forward.lower(params, left, right).compile()
+    forward = jax.jit(model_forward(config)).lower(params, left, right).compile()
     compile_s = time.perf_counter() - t
     release_free_memory()  # what initialisation and compilation freed
     forward(params, left, right).block_until_ready()
@@ -311,6 +314,7 @@ def child_breakdown(args: argparse.Namespace) -> dict:
 
     from nbs_jax.attention import get_attention, xla_attention
     from nbs_jax.cost import forward_cost, xla_flops
+    from nbs_jax.inference.predictor import model_forward
     from nbs_jax.pos_embed import resample_grid
 
     config, model, params, left, right = _build(args)
@@ -399,7 +403,7 @@ def child_breakdown(args: argparse.Namespace) -> dict:
         rows.append({"part": part.name, "calls": part.calls, "s": _median(times), "flops": flops})
         print(f"  timed {part.name}: {_median(times) * 1e3:.1f} ms x {part.calls}", flush=True)
 
-    forward = jax.jit(lambda p, a, b: model.apply({"params": p}, a, b))
+    forward = jax.jit(model_forward(config))
     forward_times = _time(lambda: forward(params, left, right), args.repeats)
 
     # Every attention implementation on the same local and global inputs.
@@ -484,11 +488,15 @@ def child_memory(args: argparse.Namespace) -> dict:
     for the forward module only) and the measured RSS around one forward."""
     import jax
 
+    from nbs_jax.inference.predictor import model_forward
+
     config, model, params, left, right = _build(args)
     rss_before_gb = status_kib("VmRSS") / 2**20
 
-    def nbs_forward(p, a, b):
-        return model.apply({"params": p}, a, b)
+    inference = model_forward(config)
+
+    def nbs_forward(p, a, b):  # the name selects the module XLA dumps
+        return inference(p, a, b)
 
     compiled = jax.jit(nbs_forward).lower(params, left, right).compile()
     analysis = compiled.memory_analysis()
@@ -532,6 +540,8 @@ def child_memory(args: argparse.Namespace) -> dict:
 def run_child(mode: str, size: str, resolution: str, attention: str, repeats: int, **extra) -> dict:
     cmd = [sys.executable, __file__, "--child", mode, "--size", size]
     cmd += ["--resolution", resolution, "--attention", attention, "--repeats", str(repeats)]
+    for item in extra.pop("overrides", ()):
+        cmd += ["--set", item]
     env = os.environ.copy()
     if "malloc" in extra:
         env[ENV_VAR] = "1" if extra.pop("malloc") else "0"
@@ -592,6 +602,9 @@ def main() -> None:
     p.add_argument("--size", default="L")
     p.add_argument("--resolution", default="546x966")
     p.add_argument("--dump-dir")
+    p.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="config override"
+    )
     args = p.parse_args()
     if args.child:
         tune_malloc()  # before jax is imported (the child imports it lazily)
@@ -610,6 +623,7 @@ def main() -> None:
             args.attention,
             args.repeats,
             candidates=args.candidates,
+            overrides=args.set,
         )
         print_breakdown(r)
         print(json.dumps(r))
@@ -625,6 +639,7 @@ def main() -> None:
                     args.attention,
                     args.repeats,
                     malloc=tuned,
+                    overrides=args.set,
                 )
             )
             print_forward(rows[-1])
@@ -642,11 +657,15 @@ def main() -> None:
     if not args.memory_only:
         for size in args.sizes.split(","):
             for res in args.resolutions.split(","):
-                rows.append(run_child("forward", size, res, args.attention, args.repeats))
+                rows.append(
+                    run_child(
+                        "forward", size, res, args.attention, args.repeats, overrides=args.set
+                    )
+                )
                 print_forward(rows[-1])
     memory = []
     for attention in args.memory_attention.split(","):
-        mem = run_child("memory", args.size, args.resolution, attention, 1)
+        mem = run_child("memory", args.size, args.resolution, attention, 1, overrides=args.set)
         memory.append(mem)
         print(
             f"memory: ViT-{mem['size']} fp32 {args.resolution} attention={attention}: weights "

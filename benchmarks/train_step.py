@@ -1,6 +1,7 @@
 """Train-step cost on this CPU: step time, samples/s and MFU; peak memory of remat.
 
     python benchmarks/train_step.py [--repeats 2] [--skip-memory]
+    python benchmarks/train_step.py --memory-options --repeats 5   # cost of the memory options
 
 Each case runs the real jitted train step of `nbs_jax.train.step` (loss,
 Muon-AdamW, clipping, donation) on one CPU device with a random batch:
@@ -181,12 +182,52 @@ def memory_case(remat: bool) -> dict:
     return row
 
 
+# The high-resolution stage's memory settings (configs/stage2_highres_*: blocked
+# attention, remat, scanned layers) at a size that runs in minutes here.
+MEMORY_BASE = [
+    "train.batch_size=1",
+    "model.attention=blocked",
+    "model.remat=true",
+    "model.scan_layers=true",
+]
+MEMORY_OPTIONS = {
+    "neither": [],
+    "attention_remat_queries": ["model.attention_remat_queries=true"],
+    "decoder.remat": ["model.decoder.remat=true"],
+    "both": ["model.attention_remat_queries=true", "model.decoder.remat=true"],
+}
+
+
+def memory_options_cost(repeats: int) -> list[dict]:
+    """Step time of the two train-memory options (default off), one process,
+    ViT-S at 966x546: what their recomputation costs where memory is no issue."""
+    rows = []
+    # "neither" again at the end: how far the machine drifted during the run.
+    cases = [*MEMORY_OPTIONS.items(), ("neither, again", [])]
+    for label, extra in cases:
+        rows.append(time_case(label, "nbs_small", [*MEMORY_BASE, *extra], repeats))
+    base = rows[0]["step_s"]
+    for r in rows:
+        r["step_vs_neither"] = r["step_s"] / base
+        print(f"{r['case']:<28} step {r['step_s']:6.2f} s = {r['step_vs_neither']:.3f} x neither")
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--skip-memory", action="store_true")
+    parser.add_argument(
+        "--memory-options",
+        action="store_true",
+        help="only the step-time cost of model.attention_remat_queries and model.decoder.remat",
+    )
     args = parser.parse_args()
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}, {os.cpu_count()} CPUs")
+    print(f"load average {os.getloadavg()}")
+    if args.memory_options:
+        print(json.dumps({"memory_options": memory_options_cost(args.repeats)}))
+        return
     rows = [
         time_case("small (ViT-S) native", "nbs_small", ["train.batch_size=1"], args.repeats),
         time_case(

@@ -316,3 +316,24 @@ def test_large_resolutions_get_a_memory_linear_attention():
     assert inference_attention(config, (2170, 3850), "xla") == "xla"  # asked for
     blocked = load_config("nbs_vitl_966x546", ["model.attention=blocked"])
     assert inference_attention(blocked, (2170, 3850), None) is None
+
+
+def test_cpu_inference_tiles_the_decoder_tail_with_the_same_output():
+    # A config that never tiles (0) gets row strips past CPU_TILE_PIXELS on
+    # CPU: less host memory, the untiled model's output.
+    from nbs_jax.inference.predictor import CPU_TILE_PIXELS
+    from nbs_jax.model import build_model
+
+    config = load_config(
+        "nbs_tiny", [*TINY_MODEL, "resolution=(28,42)", "model.decoder.tile_pixels=0"]
+    )
+    params = random_params(config)
+    h, w = 14 * 40, 14 * 60
+    assert h * w > CPU_TILE_PIXELS
+    x = jax.random.uniform(jax.random.key(0), (1, h, w, 3))
+    forward = jax.jit(model_forward(config))
+    model = build_model(config)
+    plain = jax.jit(lambda p, a, b: model.apply({"params": p}, a, b))
+    assert "while" in forward.lower(params, x, x).as_text()  # the strips' loops
+    assert "while" not in plain.lower(params, x, x).as_text()
+    np.testing.assert_allclose(forward(params, x, x), plain(params, x, x), atol=1e-6)

@@ -51,6 +51,12 @@ INPUT = "input"  # resolution: each pair at its own size, padded to whole patche
 # Joint tokens above which a config's "xla" attention is replaced at inference
 # (16k: (heads, N, N) fp32 scores of 16 GiB for ViT-L).
 XLA_MAX_TOKENS = 16384
+# Output pixels above which the DPT's full-resolution tail runs in row strips
+# when inferring on CPU (see nbs_jax.dpt): at 966x546 the untiled tail's maps
+# (257 MiB for the 128-channel one) raised NBS-L's fp32 forward peak RSS from
+# 2.26 to 2.56 GB, and strips cost ~4 % of the decoder's time, 0.3 % of the
+# forward's (benchmarks/model_cost.py --memory-only --set model.decoder.tile_pixels=...).
+CPU_TILE_PIXELS = 262_144
 
 log = logging.getLogger(__name__)
 
@@ -126,6 +132,10 @@ def model_forward(
     model = build_model(config, **overrides)
     if model.encoder.attention == "cudnn" and model.encoder.dtype == jnp.float32:
         raise ConfigError("attention 'cudnn' (FlashAttention) needs --dtype bf16 or fp16")
+    tile = model.decoder.tile_pixels
+    if jax.default_backend() == "cpu" and not 0 < tile <= CPU_TILE_PIXELS:
+        # Same outputs (tests/test_model.py), less host memory.
+        model = model.clone(decoder=model.decoder.clone(tile_pixels=CPU_TILE_PIXELS))
 
     def forward(params, left, right):
         return model.apply({"params": params}, left, right).astype(jnp.float32)
