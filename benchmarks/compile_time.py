@@ -3,6 +3,7 @@
     python benchmarks/compile_time.py                   # NBS-L at 966x546 (the issue-15 figure)
     python benchmarks/compile_time.py --size test       # a tiny model, seconds: checks the script
     python benchmarks/compile_time.py --set model.remat=true --set model.attention=blocked
+    python benchmarks/compile_time.py --parts            # where the step's compile time goes
 
 For `model.scan_layers` off and on, each in a fresh process (no compilation
 cache, so neither run profits from the other), this lowers and compiles
@@ -113,6 +114,19 @@ def child(args: argparse.Namespace) -> dict:
     with jax.set_mesh(mesh):
         lowered, row["step_lower_s"] = _timed(lambda: step.jitted.lower(abstract, batch))
         compiled, row["step_compile_s"] = _timed(lowered.compile)
+    if args.parts:
+        # The step's two big pieces on their own: the model's forward and
+        # backward (a plain mean of the output as the loss) and the optimizer.
+        def loss(p, left, right):
+            return model.apply({"params": p}, left, right).mean()
+
+        grad = jax.jit(jax.grad(loss))
+        lowered, row["grad_lower_s"] = _timed(lambda: grad.lower(params, image, image))
+        _, row["grad_compile_s"] = _timed(lowered.compile)
+        update = jax.jit(tx.update)
+        opt_state = jax.eval_shape(tx.init, params)
+        lowered, row["opt_lower_s"] = _timed(lambda: update.lower(params, opt_state, params))
+        _, row["opt_compile_s"] = _timed(lowered.compile)
     row["step_temp_bytes"] = _temp_bytes(compiled)
     row["backend"] = f"jax {jax.__version__}, {jax.devices()[0].device_kind}"
     row["config"] = {
@@ -126,12 +140,28 @@ def child(args: argparse.Namespace) -> dict:
     return row
 
 
-def _run_child(args: argparse.Namespace, scan: bool) -> dict:
+# --parts: where a ViT-L step's compile time goes. The last two rows are not
+# the paper's model: "2 segments" moves the decoder taps to (5, 23, 23, 23) so
+# that the scan needs only its two distinct units (layers 0-5 as 6 x (local),
+# 6-23 as 9 x (local, global)), an estimate of merging identical segments; "4
+# layers" keeps the decoder, loss and optimizer but has almost no encoder: the
+# part of the step that no layer layout changes.
+PARTS = {
+    "unrolled": (False, []),
+    "scanned": (True, []),
+    "scanned, 2 segments": (True, ["model.decoder.layers=(5,23,23,23)"]),
+    "4 layers, unrolled": (False, ["model.depth=4", "model.decoder.layers=(0,1,2,3)"]),
+}
+
+
+def _run_child(args: argparse.Namespace, scan: bool, extra: list[str] = ()) -> dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--child", "--size", args.size]
     cmd += ["--scan", str(scan).lower()]
+    if args.parts:
+        cmd += ["--parts"]
     if args.resolution:
         cmd += ["--resolution", args.resolution]
-    for item in args.set:
+    for item in [*args.set, *extra]:
         cmd += ["--set", item]
     # No persistent compilation cache: the second layout must not reuse anything.
     env = {**os.environ, "JAX_ENABLE_COMPILATION_CACHE": "false"}
@@ -141,6 +171,29 @@ def _run_child(args: argparse.Namespace, scan: bool) -> dict:
 
 def _gib(n: int | None) -> str:
     return "     n/a" if n is None else f"{n / GB:8.2f}"
+
+
+def print_parts(args: argparse.Namespace) -> None:
+    if args.size != "L":
+        raise SystemExit("--parts is defined for --size L (its rows move ViT-L's decoder taps)")
+    print(f"load average {os.getloadavg()}; lower + compile seconds, fresh process per row")
+    print(f"{'':22}| {'grad':>7} | {'optimizer':>9} | {'train step':>10}")
+    rows = {}
+    for label, (scan, extra) in PARTS.items():
+        r = rows[label] = _run_child(args, scan, extra)
+        total = {k: r[f"{k}_lower_s"] + r[f"{k}_compile_s"] for k in ("grad", "opt", "step")}
+        r["totals"] = total
+        print(f"{label:22}| {total['grad']:7.2f} | {total['opt']:9.2f} | {total['step']:10.2f}")
+    step = {k: r["totals"]["step"] for k, r in rows.items()}
+    fixed = step["4 layers, unrolled"]
+    print(
+        f"train step unrolled / scanned {step['unrolled'] / step['scanned']:.2f}x, "
+        f"/ 2 segments {step['unrolled'] / step['scanned, 2 segments']:.2f}x; "
+        f"without the 4-layer step's {fixed:.1f} s (decoder, loss, optimizer): "
+        f"{(step['unrolled'] - fixed) / (step['scanned'] - fixed):.2f}x and "
+        f"{(step['unrolled'] - fixed) / (step['scanned, 2 segments'] - fixed):.2f}x"
+    )
+    print(json.dumps({"parts": rows}))
 
 
 def main() -> None:
@@ -154,11 +207,17 @@ def main() -> None:
     parser.add_argument(
         "--scan", choices=("true", "false"), default="false", help=argparse.SUPPRESS
     )
+    parser.add_argument(
+        "--parts", action="store_true", help="ViT-L: grad, optimizer and step apart (PARTS)"
+    )
     args = parser.parse_args()
 
     if args.child:
         args.scan = args.scan == "true"
         print(json.dumps(child(args)))
+        return
+    if args.parts:
+        print_parts(args)
         return
 
     rows = [_run_child(args, scan) for scan in (False, True)]

@@ -305,17 +305,22 @@ def test_input_resolution_runs_a_large_odd_size_on_its_own_token_grid(tmp_path):
     assert sorted(batched._compiled) == [(2, 28, 42, 3), (2, 42, 56, 3)]  # padded batches
 
 
-def test_large_resolutions_get_a_memory_linear_attention():
-    from nbs_jax.inference.predictor import inference_attention
+def test_large_resolutions_get_a_memory_linear_attention(monkeypatch):
+    from nbs_jax.inference import predictor
 
     config = load_config("nbs_vitl_966x546")
     assert config.model.attention == "xla"
-    assert inference_attention(config, None, None) is None  # 5382 tokens: the config's
-    assert inference_attention(config, (2170, 3850), None) == "rows"  # on CPU
-    assert inference_attention(config, "input", None) == "rows"
-    assert inference_attention(config, (2170, 3850), "xla") == "xla"  # asked for
+    # On CPU a config's "xla" always becomes "auto" (its CPU formulation).
+    assert predictor.inference_attention(config, None, None) == "auto"
+    assert predictor.inference_attention(config, "input", None) == "auto"
+    assert predictor.inference_attention(config, (2170, 3850), "xla") == "xla"  # asked for
     blocked = load_config("nbs_vitl_966x546", ["model.attention=blocked"])
-    assert inference_attention(blocked, (2170, 3850), None) is None
+    assert predictor.inference_attention(blocked, (2170, 3850), None) is None
+    # Elsewhere only past XLA_MAX_TOKENS joint tokens, or per-input sizes.
+    monkeypatch.setattr(predictor.jax, "default_backend", lambda: "gpu")
+    assert predictor.inference_attention(config, None, None) is None  # 5382 tokens
+    assert predictor.inference_attention(config, (2170, 3850), None) == "blocked"
+    assert predictor.inference_attention(config, "input", None) == "blocked"
 
 
 def test_cpu_inference_tiles_the_decoder_tail_with_the_same_output():

@@ -81,19 +81,27 @@ class Prediction:
 
 
 def memory_linear_attention() -> str:
-    """The attention whose memory is linear in tokens for this backend: "rows"
-    on CPU (exact, the faster there), "blocked" elsewhere."""
-    return "rows" if jax.default_backend() == "cpu" else "blocked"
+    """The attention whose memory is linear in tokens for this backend: "auto"
+    on CPU (its CPU formulation, exact and the fastest there), "blocked"
+    elsewhere."""
+    return "auto" if jax.default_backend() == "cpu" else "blocked"
 
 
 def inference_attention(
     config: ConfigDict, resolution: Sequence[int] | str | None, attention: str | None
 ) -> str | None:
-    """`attention` if given; else the config's, unless that is "xla" and the
-    resolution is "input" or gives more than XLA_MAX_TOKENS joint tokens, where
-    it is `memory_linear_attention()` (logged)."""
+    """`attention` if given; else the config's, unless that is "xla" and either
+    jax runs on CPU or the resolution is "input" or gives more than
+    XLA_MAX_TOKENS joint tokens: then it is `memory_linear_attention()` (logged).
+
+    On CPU "xla" always gives way: at NBS-L's 966x546 its forward peaks at
+    6.0 GB RSS against 2.3 GB, and runs no faster (benchmarks/model_cost.py
+    --breakdown, --memory-only)."""
     if attention is not None or config.model.attention != "xla":
         return attention
+    if jax.default_backend() == "cpu":
+        log.info("attention 'auto' instead of the config's 'xla' on CPU (same outputs)")
+        return memory_linear_attention()
     if resolution == INPUT:
         tokens = None
     else:

@@ -99,9 +99,16 @@ def newton_schulz(
     # The norm in float32 even when iterating in bf16: it sets every singular
     # value's start, and bf16 sums of many squares lose digits.
     x = (x / (jnp.linalg.norm(x) + eps)).astype(dtype)
-    for _ in range(steps):  # a handful of static steps: unrolled, XLA fuses them
+
+    def step(_, x):
         gram = x @ x.T
-        x = a * x + (b * gram + c * gram @ gram) @ x
+        return a * x + (b * gram + c * gram @ gram) @ x
+
+    # A loop, not `steps` unrolled copies: one body per matrix shape to compile
+    # (the unrolled ViT-L train step's optimizer compiled in 10.7 s, looped in
+    # 6.9 s on XLA:CPU; benchmarks/compile_time.py --parts), and nothing crosses
+    # iterations that XLA could have fused.
+    x = jax.lax.fori_loop(0, steps, step, x)
     x = x.astype(jnp.float32)
     return x.T if transposed else x
 
