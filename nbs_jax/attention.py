@@ -21,8 +21,18 @@ shape. They agree numerically, forward and backward (tests/test_attention.py):
   rematerialises each query block too, so those carries exist for one query
   block at a time (O(Nk * D) per head), for one more attention forward in
   the backward pass; outputs and gradients are unchanged.
-- "auto": "rows" when lowered for CPU, "xla" elsewhere (`lax.platform_dependent`,
-  so a multi-platform `jax.export` carries both).
+- "fused_cpu": the compiled CPU kernel of nbs_jax/kernels/attention_cpu.cc
+  (exact, fp32, one fused loop over (batch, head, query block) tiles with the
+  whole row of keys, called through the XLA FFI), built on demand with
+  `python -m nbs_jax.kernels.build`. Its backward pass is the vjp of "rows"
+  (recomputed: the kernel saves nothing). bf16/fp16 inputs are cast to fp32
+  for the kernel and its result back to v's dtype; fp64 inputs run "rows".
+  Without the library (not built, stale, or not loadable) it runs "rows",
+  with one logged warning. CPU only.
+- "auto": on CPU "fused_cpu" when its library is available, else "rows";
+  "xla" on every other platform (`lax.platform_dependent`, so a multi-platform
+  `jax.export` carries both; the choice between the kernel and "rows" is made
+  when tracing).
 - "cudnn": `jax.nn.dot_product_attention(implementation="cudnn")`, the
   FlashAttention kernel on NVIDIA GPUs (fp16/bf16 only).
 - "pallas_tpu": the Pallas TPU FlashAttention kernel
@@ -35,24 +45,46 @@ The two Pallas kernels also run on CPU in Pallas interpret mode
 proves the wrappers' layout, padding, masking and scale and the kernels'
 arithmetic, not their compilation or speed on the hardware (nothing here was
 run on a TPU or GPU).
+
+Serialization and the kernel. A program traced with "fused_cpu" (or "auto"
+on CPU with the library loaded) holds an XLA custom call to the FFI target
+`nbs_jax.kernels.TARGET`: it runs only in a process that has registered that
+target (import nbs_jax.kernels and call `load()`), and `jax.export` refuses to
+serialize it (a custom call without compatibility guarantees). `nbs export`
+therefore traces under `nbs_jax.kernels.disabled()`: its "auto" exports "rows"
+on CPU, pure JAX, whatever is built; it refuses "fused_cpu". The ONNX export
+always uses "xla" and is unaffected.
 """
 
 from __future__ import annotations
 
 import functools
+import logging
 from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 
+from nbs_jax import kernels
 from nbs_jax.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 AttentionFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
-IMPLEMENTATIONS = ("xla", "rows", "blocked", "auto", "cudnn", "pallas_tpu", "pallas_gpu")
+IMPLEMENTATIONS = (
+    "xla",
+    "rows",
+    "blocked",
+    "auto",
+    "fused_cpu",
+    "cudnn",
+    "pallas_tpu",
+    "pallas_gpu",
+)
 
 # The jax backend each hardware-only implementation needs (jax.default_backend()).
-REQUIRED_BACKEND = {"cudnn": "gpu", "pallas_tpu": "tpu", "pallas_gpu": "gpu"}
+REQUIRED_BACKEND = {"cudnn": "gpu", "pallas_tpu": "tpu", "pallas_gpu": "gpu", "fused_cpu": "cpu"}
 
 
 def xla_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
@@ -212,15 +244,62 @@ def rows_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, block_size: int 
     return out.swapaxes(1, 2)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _fused_fp32(q: jax.Array, k: jax.Array, v: jax.Array, block_size: int) -> jax.Array:
+    return kernels.attention(q, k, v)
+
+
+def _fused_fp32_forward(q, k, v, block_size):
+    return kernels.attention(q, k, v), (q, k, v)
+
+
+def _fused_fp32_backward(block_size, residuals, cotangent):
+    # The kernel keeps no softmax statistics; "rows" recomputes its tiles (the
+    # same arithmetic, so the gradient is that of the forward to rounding).
+    _, vjp = jax.vjp(functools.partial(rows_attention, block_size=block_size), *residuals)
+    return vjp(cotangent)
+
+
+_fused_fp32.defvjp(_fused_fp32_forward, _fused_fp32_backward)
+
+_warned_fallback = False
+
+
+def _fused_or_rows(q: jax.Array, k: jax.Array, v: jax.Array, block_size: int) -> jax.Array:
+    """The kernel where it can run, else "rows" (warned once per process)."""
+    global _warned_fallback
+    if not kernels.available():
+        if not _warned_fallback:
+            _warned_fallback = True
+            log.warning(
+                "attention 'fused_cpu': the kernel is not available (%s); running 'rows'",
+                kernels.unavailable_reason(),
+            )
+        return rows_attention(q, k, v, block_size=block_size)
+    if jnp.float64 in (q.dtype, k.dtype, v.dtype):  # the kernel would lose precision
+        return rows_attention(q, k, v, block_size=block_size)
+    dtype = v.dtype
+    q, k, v = (x.astype(jnp.float32) for x in (q, k, v))
+    return _fused_fp32(q, k, v, block_size).astype(dtype)
+
+
+def fused_cpu_attention(
+    q: jax.Array, k: jax.Array, v: jax.Array, *, block_size: int = 256
+) -> jax.Array:
+    """The compiled CPU kernel (nbs_jax.kernels), or "rows" without it (see the
+    module docstring). `block_size` is that of "rows", which computes the
+    gradient (and the forward, without the library); the kernel's own query
+    block is its default. CPU only (checked at trace time)."""
+    _require_backend("fused_cpu")
+    return _fused_or_rows(q, k, v, block_size)
+
+
 def auto_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, block_size: int = 256) -> jax.Array:
-    """ "rows" on CPU, "xla" on every other platform, chosen at lowering."""
-    return jax.lax.platform_dependent(
-        q,
-        k,
-        v,
-        cpu=functools.partial(rows_attention, block_size=block_size),
-        default=xla_attention,
-    )
+    """ "fused_cpu" (its library available) or "rows" on CPU, "xla" on every
+    other platform, chosen at lowering."""
+    cpu = _fused_or_rows if kernels.available() else rows_attention
+    cpu = functools.partial(cpu, block_size=block_size)
+    return jax.lax.platform_dependent(q, k, v, cpu=cpu, default=xla_attention)
 
 
 def cudnn_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
@@ -230,9 +309,12 @@ def cudnn_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
 def _require_backend(name: str) -> None:
     backend = jax.default_backend()
     if backend != REQUIRED_BACKEND[name]:
+        hint = "" if name == "fused_cpu" else (
+            f" (pass interpret=True to {name}_attention to emulate it on CPU)"
+        )  # fmt: skip
         raise ConfigError(
             f"model.attention={name!r} needs a {REQUIRED_BACKEND[name].upper()}; jax runs on "
-            f"{backend} (pass interpret=True to {name}_attention to emulate it on CPU)"
+            f"{backend}{hint}"
         )
 
 
@@ -415,6 +497,8 @@ def get_attention(name: str, block_size: int = 256, remat_queries: bool = False)
         )
     if name == "auto":
         return functools.partial(auto_attention, block_size=block_size)
+    if name == "fused_cpu":
+        return functools.partial(fused_cpu_attention, block_size=block_size)
     if name == "cudnn":
         return cudnn_attention
     # The Pallas kernels keep their libraries' tiles (128; `block_size` is

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from nbs_jax import kernels
 from nbs_jax.attention import (
     IMPLEMENTATIONS,
     auto_attention,
@@ -124,10 +125,12 @@ def test_rows_never_builds_the_score_matrix():
 
 
 def test_auto_lowers_to_rows_on_cpu_and_exports_for_other_platforms():
+    # Without the compiled kernel (tests/test_kernels.py tests "auto" with it).
     q, k, v = qkv(1, 64, 64, 2, 8, seed=3)
     f = functools.partial(auto_attention, block_size=16)
-    assert "while" in jax.jit(f).lower(q, k, v).as_text()  # rows' loop
-    exported = jax.export.export(jax.jit(f), platforms=("cpu", "cuda"))(q, k, v)
+    with kernels.disabled():
+        assert "while" in jax.jit(f).lower(q, k, v).as_text()  # rows' loop
+        exported = jax.export.export(jax.jit(f), platforms=("cpu", "cuda"))(q, k, v)
     np.testing.assert_allclose(exported.call(q, k, v), xla_attention(q, k, v), atol=1e-5)
 
 
@@ -137,6 +140,7 @@ def test_get_attention_knows_every_implementation():
         "rows",
         "blocked",
         "auto",
+        "fused_cpu",
         "cudnn",
         "pallas_tpu",
         "pallas_gpu",

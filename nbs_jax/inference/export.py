@@ -6,6 +6,13 @@ runs on a GPU server). Weights are either folded in as constants (one
 self-contained file) or passed as arguments and stored next to it as .npz
 (small module; the same export serves any checkpoint of the architecture).
 `nbs_jax.inference.exported` reads the bundle back with only jax and numpy.
+
+The compiled CPU attention kernel (nbs_jax.kernels, "fused_cpu") is an XLA
+custom call that only a process which registered it can run, and that
+`jax.export` refuses to serialize; a bundle must run anywhere. So the forward
+is traced under `nbs_jax.kernels.disabled()`: "auto" lowers to "rows" for CPU
+(and "xla" elsewhere), pure JAX whether or not the kernel is built, and
+"fused_cpu" is refused.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import export as jax_export
 
+from nbs_jax import kernels
 from nbs_jax.config import ConfigDict, config_to_dict, model_only_config, parse_resolution
 from nbs_jax.errors import ConfigError
 from nbs_jax.inference import exported as bundle
@@ -57,6 +65,11 @@ def export_forward(
             f"attention {attention!r} lowers only for {sorted(kernel_platforms[attention])}, "
             f"not for {platforms}"
         )
+    if attention == "fused_cpu":
+        raise ConfigError(
+            "attention 'fused_cpu' is a custom call that an exported module cannot carry; "
+            "'auto' exports 'rows' for CPU and 'xla' for the other platforms"
+        )
     h, w = check_resolution(resolution, config.model.patch_size)
     forward = model_forward(config, dtype=dtype, attention=attention)
     image = jax.ShapeDtypeStruct((batch, h, w, 3), jnp.float32)
@@ -66,7 +79,8 @@ def export_forward(
     else:
         abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params)
         fn, args = jax.jit(forward), (abstract, image, image)
-    return jax_export.export(fn, platforms=platforms)(*args)
+    with kernels.disabled():  # pure JAX: no custom call in the module
+        return jax_export.export(fn, platforms=platforms)(*args)
 
 
 def export_checkpoint(checkpoint: str | Path, output: str | Path, **options: Any) -> list[Path]:
