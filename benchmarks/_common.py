@@ -19,25 +19,30 @@ def reset_peak_rss() -> bool:
         return False
 
 
-def matmul_flops_per_s(dtype: str = "float32", width: int = 1024, repeats: int = 5) -> float:
-    """FLOP/s of a transformer-MLP-shaped product, (tokens, D) @ (D, 4D), the
-    reference that achieved FLOP/s are divided by (measured in the same process)."""
-    import statistics
-    import time
-
+def matmul_reference(dtype: str = "float32", width: int = 1024):
+    """(jitted fn, args, FLOPs) of a transformer-MLP-shaped product, (tokens, D) @
+    (D, 4D), the reference that achieved FLOP/s are divided by."""
     import jax
 
     m, k, n = 5392, width, 4 * width
     a = jax.random.normal(jax.random.key(0), (m, k), dtype)
     b = jax.random.normal(jax.random.key(1), (k, n), dtype)
-    f = jax.jit(lambda a, b: a @ b)
+    return jax.jit(lambda a, b: a @ b), (a, b), 2 * m * k * n
+
+
+def matmul_flops_per_s(dtype: str = "float32", width: int = 1024, repeats: int = 5) -> float:
+    """FLOP/s of `matmul_reference` (measured in the same process)."""
+    import statistics
+    import time
+
+    f, (a, b), flops = matmul_reference(dtype, width)
     f(a, b).block_until_ready()
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
         f(a, b).block_until_ready()
         times.append(time.perf_counter() - t)
-    return 2 * m * k * n / statistics.median(times)
+    return flops / statistics.median(times)
 
 
 def padded_wh(text: str, patch: int) -> tuple[int, int]:
