@@ -202,8 +202,8 @@ def _harvest(model, params, left, right) -> tuple[list[Call], list[tuple]]:
 
     real = vit.get_attention
 
-    def recording(name, block_size=256):
-        fn = real(name, block_size)
+    def recording(name, *args, **kwargs):
+        fn = real(name, *args, **kwargs)
 
         def record(q, k, v):
             attention_shapes.append((q.shape, k.shape, q.dtype))
@@ -251,7 +251,7 @@ def _attention_core_as_sum() -> Iterator[list[int]]:
 
     used = [0]
 
-    def stub(name, block_size=256):
+    def stub(name, *args, **kwargs):
         def core(q, k, v):
             used[0] += 1
             return q + k + v
@@ -590,7 +590,7 @@ def main() -> None:
     )
     p.add_argument(
         "--candidates",
-        default="xla,rows,rows@512,blocked",
+        default="xla,rows,rows@512,blocked,fused_cpu",
         help="attention implementations the breakdown compares (name or name@block)",
     )
     p.add_argument("--malloc", action="store_true", help="forward with and without malloc tuning")

@@ -110,6 +110,7 @@ def run_nbs(config_name: str, pair: dict, args: argparse.Namespace) -> dict:
 
     from nbs_jax._malloc import release_free_memory
     from nbs_jax.config import load_config
+    from nbs_jax.inference.predictor import model_forward
     from nbs_jax.model import abstract_params, build_model, count_params
 
     h, w = pair["left"].shape[:2]
@@ -125,8 +126,8 @@ def run_nbs(config_name: str, pair: dict, args: argparse.Namespace) -> dict:
         nn.unbox(abstract_params(config, model)),
     )
     left, right = (jax.device_put(pair[k][None]) for k in ("left", "right"))  # (1, H, W, 3)
-    forward = jax.jit(lambda p, a, b: model.apply({"params": p}, a, b))
-    forward = forward.lower(params, left, right).compile()
+    # The inference forward, as Predictor and `nbs predict` run it.
+    forward = jax.jit(model_forward(config)).lower(params, left, right).compile()
     release_free_memory()  # what initialisation and compilation freed
     result = _measure(
         lambda: forward(params, left, right).block_until_ready(), args.warmup, args.repeats

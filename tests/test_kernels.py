@@ -230,6 +230,15 @@ def test_stale_library_is_refused(kernel, monkeypatch):
     assert "rebuild" in kernels._failures[kernel]
 
 
+def test_native_library_is_refused_on_another_cpu(kernel, generic_kernel, monkeypatch):
+    monkeypatch.setattr(kernels, "cpu_fingerprint", lambda: "fedcba9876543210")
+    monkeypatch.setattr(kernels, "_failures", {})
+    assert not kernels.load(kernel, target="nbs_attention_f32_other_cpu_test")
+    assert "--generic" in kernels._failures[kernel]
+    # The portable build runs anywhere.
+    assert kernels.load(generic_kernel, target="nbs_attention_f32_generic_any_cpu_test")
+
+
 def test_build_without_a_compiler(monkeypatch, tmp_path):
     monkeypatch.delenv("CXX", raising=False)
     monkeypatch.setattr(build.shutil, "which", lambda name: None)

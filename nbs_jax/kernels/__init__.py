@@ -63,6 +63,19 @@ def source_hash() -> str | None:
         return None
 
 
+def cpu_fingerprint() -> str:
+    """The first 16 hex digits of the SHA-256 of this CPU's feature flags
+    (Linux /proc/cpuinfo), "unknown" where they cannot be read. A -march=native
+    library records its build CPU's, and runs only where they are the same."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            line = next((x for x in f if x.startswith(("flags", "Features"))), "")
+    except OSError:
+        return "unknown"
+    flags = " ".join(sorted(line.partition(":")[2].split()))
+    return hashlib.sha256(flags.encode()).hexdigest()[:16] if flags else "unknown"
+
+
 def _open(path: Path) -> ctypes.CDLL:
     """The library at `path`, checked to be built from this source; raises
     OSError with the reason otherwise."""
@@ -76,6 +89,16 @@ def _open(path: Path) -> ctypes.CDLL:
         raise OSError(
             f"{path} was built from another version of {SOURCE.name} ({got}, this one is "
             f"{want}); rebuild it: python -m nbs_jax.kernels.build"
+        )
+    # A -march=native build may use any instruction this CPU has: elsewhere it
+    # could die of SIGILL, so it is refused instead.
+    lib.NbsAttentionCpu.restype = ctypes.c_char_p
+    built_for, here = lib.NbsAttentionCpu().decode(), cpu_fingerprint()
+    if built_for not in ("any", here):
+        raise OSError(
+            f"{path} was built with -march=native on a CPU with other instruction sets "
+            f"({built_for}, this one is {here}); rebuild it here, or build the portable "
+            "one: python -m nbs_jax.kernels.build --generic"
         )
     return lib
 

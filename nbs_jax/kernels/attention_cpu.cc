@@ -55,6 +55,9 @@
 
 #include "xla/ffi/api/ffi.h"
 
+#ifndef NBS_KERNEL_CPU
+#define NBS_KERNEL_CPU "any"
+#endif
 #ifndef NBS_KERNEL_SOURCE_HASH
 #define NBS_KERNEL_SOURCE_HASH "unknown"
 #endif
@@ -561,3 +564,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(NbsAttentionF32, Attention,
 // refuses a library built from another version of this file).
 extern "C" const char* NbsAttentionVariant() { return NBS_AVX512 ? "avx512" : "generic"; }
 extern "C" const char* NbsAttentionSourceHash() { return NBS_KERNEL_SOURCE_HASH; }
+// The instruction sets it was compiled for: a fingerprint of the build CPU's
+// flags under -march=native, "any" for the generic build.
+extern "C" const char* NbsAttentionCpu() { return NBS_KERNEL_CPU; }

@@ -11,7 +11,9 @@ plain-loop kernels for any x86-64 (or other) CPU. Nothing builds at import
 time: without a library "fused_cpu" falls back to "rows" and "auto" uses
 "rows" (nbs_jax.attention). The build needs a C++17 compiler ($CXX, else g++,
 else c++) and jaxlib's FFI headers (`jax.ffi.include_dir()`); it embeds a hash
-of the source, and the loader refuses a library built from another version.
+of the source and, for -march=native, a fingerprint of this CPU's feature
+flags; the loader refuses a library built from another version of the source,
+or natively for another kind of CPU.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from nbs_jax.kernels import SOURCE, library_path, source_hash
+from nbs_jax.kernels import SOURCE, cpu_fingerprint, library_path, source_hash
 
 
 class BuildError(RuntimeError):
@@ -47,7 +49,10 @@ def command(output: Path, *, generic: bool = False, cxx: str | None = None) -> l
     import jax
 
     flags = ["-O3", "-std=c++17", "-shared", "-fPIC", "-Wall", "-Wextra", "-Wno-unused-parameter"]
-    flags += ["-DNBS_ATTENTION_GENERIC"] if generic else ["-march=native"]
+    if generic:
+        flags += ["-DNBS_ATTENTION_GENERIC"]
+    else:
+        flags += ["-march=native", f'-DNBS_KERNEL_CPU="{cpu_fingerprint()}"']
     return [
         cxx or compiler(),
         *flags,
