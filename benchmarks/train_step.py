@@ -186,6 +186,7 @@ def memory_case(remat: bool) -> dict:
 # attention, remat, scanned layers) at a size that runs in minutes here.
 MEMORY_BASE = [
     "train.batch_size=1",
+    "resolution=(280,490)",
     "model.attention=blocked",
     "model.remat=true",
     "model.scan_layers=true",
@@ -200,7 +201,8 @@ MEMORY_OPTIONS = {
 
 def memory_options_cost(repeats: int) -> list[dict]:
     """Step time of the two train-memory options (default off), one process,
-    ViT-S at 966x546: what their recomputation costs where memory is no issue."""
+    ViT-S at 490x280 (700 tokens a view, so blocked attention runs 3 query
+    blocks): what their recomputation costs where memory is no issue."""
     rows = []
     # "neither" again at the end: how far the machine drifted during the run.
     cases = [*MEMORY_OPTIONS.items(), ("neither, again", [])]

@@ -20,7 +20,14 @@ compiling and before the first call.
 
 Call `tune_malloc()` before jax is imported (`nbs` and the benchmarks do), so
 that no thread has made its own arena yet. `NBS_MALLOC_TUNING=0` turns it
-off; `GLIBC_TUNABLES`, if set, is left to take effect on its own.
+off, `=1` on; unset, the caller's default applies. `GLIBC_TUNABLES`, if set,
+is left to take effect on its own.
+
+Where it pays: large forwards (NBS-L at 966x546: 6.1 M page faults per
+forward without it). Where it costs: one arena serialises the mallocs of the
+training input pipeline's threads and XLA's, and `nbs demo` trained at 18.1 and
+18.5 samples/s tuned against 21.6 and 20.7 without (two runs each, both
+orders), so `nbs train` and `nbs demo` default to glibc's own settings.
 """
 
 from __future__ import annotations
@@ -50,19 +57,26 @@ def _libc() -> ctypes.CDLL | None:
         return None
 
 
-def enabled() -> bool:
-    """False when the opt-out variable says so ("0", "false", "no", "off")."""
-    return os.environ.get(ENV_VAR, "1").strip().lower() not in ("0", "false", "no", "off")
+def enabled(default: bool = True) -> bool:
+    """What NBS_MALLOC_TUNING says ("0", "false", "no", "off" or "1", "true",
+    "yes", "on"), `default` when it is unset or empty."""
+    value = os.environ.get(ENV_VAR, "").strip().lower()
+    if value in ("0", "false", "no", "off"):
+        return False
+    if value in ("1", "true", "yes", "on"):
+        return True
+    return default
 
 
-def tune_malloc() -> bool:
-    """Applies the settings once per process. Returns whether they are in effect:
-    False when opted out, or when this is not glibc (musl, macOS) or mallopt refused."""
+def tune_malloc(default: bool = True) -> bool:
+    """Applies the settings once per process, if `enabled(default)`. Returns
+    whether they are in effect: False when off, or when this is not glibc
+    (musl, macOS) or mallopt refused."""
     global _applied
     if _applied is not None:
         return _applied
     _applied = False
-    if not enabled():
+    if not enabled(default):
         return False
     mallopt = getattr(_libc(), "mallopt", None)
     if mallopt is None:  # not glibc

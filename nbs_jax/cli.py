@@ -15,6 +15,9 @@ from nbs_jax._malloc import tune_malloc
 from nbs_jax.errors import NbsError
 
 COMMANDS = ("info", "train", "eval", "predict", "export", "convert", "data", "demo")
+# Commands that keep glibc's malloc defaults unless NBS_MALLOC_TUNING=1: the
+# tuning slows training's threads (nbs_jax/_malloc.py has the figures).
+UNTUNED_COMMANDS = ("train", "demo")
 
 
 def _load(name: str):
@@ -42,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     # First, before build_parser imports the commands and with them jax: glibc
     # malloc tuning for XLA:CPU (nbs_jax/_malloc.py; NBS_MALLOC_TUNING=0 to opt out).
-    tune_malloc()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    tune_malloc(default=not argv or argv[0] not in UNTUNED_COMMANDS)
     args = build_parser().parse_args(argv)
     try:
         return int(args._run(args) or 0)

@@ -50,7 +50,7 @@ TOKENS = "length"
 # The logical axes of q, k, v and the attention output in the sharded layout.
 QKV_AXES = ("batch", "view", TOKENS, "heads", "head_dim")
 # Implementations that run per device on a query shard against gathered keys.
-SUPPORTED = ("xla", "rows", "blocked", "auto")
+SUPPORTED = ("xla", "rows", "blocked", "auto", "fused_cpu")
 
 
 def _names(axes) -> tuple[str, ...]:

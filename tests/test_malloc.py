@@ -23,7 +23,7 @@ import ctypes, json, sys
 from nbs_jax import _malloc, cli
 jax_imported_by_cli = "jax" in sys.modules
 try:
-    cli.main(["--help"])
+    cli.main(sys.argv[1:] or ["--help"])
 except SystemExit:
     pass
 
@@ -64,14 +64,14 @@ print(json.dumps({"applied": _malloc.applied(), "faults_per_call": faults}))
 """
 
 
-def run_probe(code: str, tuning: str | None) -> dict:
+def run_probe(code: str, tuning: str | None, *args: str) -> dict:
     env = os.environ.copy()
     env.pop("GLIBC_TUNABLES", None)  # would tune glibc whatever the variable says
     env.pop("NBS_MALLOC_TUNING", None)
     if tuning is not None:
         env["NBS_MALLOC_TUNING"] = tuning
     out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300
+        [sys.executable, "-c", code, *args], capture_output=True, text=True, env=env, timeout=300
     )
     assert out.returncode == 0, out.stderr[-2000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -89,6 +89,15 @@ def test_opt_out(value):
     r = run_probe(ENTRY_POINT_PROBE, value)
     assert not r["applied"]
     assert r["mmapped_bytes"] >= 64 << 20  # glibc's default: mmap above the threshold
+
+
+@pytest.mark.parametrize("command", ["train", "demo"])
+def test_training_commands_keep_glibc_defaults_unless_asked(command):
+    # One arena slows training's threads; NBS_MALLOC_TUNING=1 still tunes.
+    r = run_probe(ENTRY_POINT_PROBE, None, command, "--help")
+    assert not r["applied"]
+    assert r["mmapped_bytes"] >= 64 << 20
+    assert run_probe(ENTRY_POINT_PROBE, "1", command, "--help")["applied"]
 
 
 def test_xla_temporaries_stop_faulting():

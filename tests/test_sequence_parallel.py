@@ -98,8 +98,11 @@ def _assert_close(loss, grads, ref_loss, ref_grads):
         ("mesh.data=2", "mesh.sequence=4"),
         ("mesh.data=2", "mesh.fsdp=2", "mesh.sequence=2", "model.attention=blocked"),
         ("mesh.data=2", "mesh.sequence=2", "mesh.tensor=2"),
+        # The kernel where tests/test_kernels.py built it earlier in the
+        # session, else its "rows" fallback.
+        ("mesh.data=2", "mesh.sequence=4", "model.attention=fused_cpu"),
     ],
-    ids=["data2_seq4", "data2_fsdp2_seq2_blocked", "data2_seq2_tensor2"],
+    ids=["data2_seq4", "data2_fsdp2_seq2_blocked", "data2_seq2_tensor2", "data2_seq4_fused"],
 )
 def test_sharded_loss_and_gradients_match_one_device(reference, overrides):
     params, ref_loss, ref_grads, ref_hlo = reference
