@@ -19,6 +19,15 @@ def reset_peak_rss() -> bool:
         return False
 
 
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo), "unknown" elsewhere."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
+    except (OSError, StopIteration):
+        return "unknown"
+
+
 def matmul_reference(dtype: str = "float32", width: int = 1024):
     """(jitted fn, args, FLOPs) of a transformer-MLP-shaped product, (tokens, D) @
     (D, 4D), the reference that achieved FLOP/s are divided by."""

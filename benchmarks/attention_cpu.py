@@ -33,21 +33,13 @@ import os
 import statistics
 import time
 
-from _common import matmul_reference
+from _common import cpu_model, matmul_reference
 
 from nbs_jax._malloc import applied, tune_malloc
 
 # (batch, tokens) of the local and global attention of NBS-L at 966x546.
 SHAPES = {"local": (2, 2696), "global": (1, 5392)}
 HEADS, HEAD_DIM = 16, 64
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
-    except (OSError, StopIteration):
-        return "unknown"
 
 
 def main() -> None:
@@ -66,7 +58,7 @@ def main() -> None:
     from nbs_jax.attention import get_attention, xla_attention
 
     kernel = kernels.available()
-    print(f"CPU: {_cpu_model()} ({os.cpu_count()} cores); load average {os.getloadavg()}")
+    print(f"CPU: {cpu_model()} ({os.cpu_count()} cores); load average {os.getloadavg()}")
     print(
         f"jax {jax.__version__}, malloc tuned: {applied()}; fused_cpu kernel: "
         + (

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from _common import matmul_flops_per_s, reset_peak_rss, status_kib
+from _common import cpu_model, matmul_flops_per_s, reset_peak_rss, status_kib
 
 from nbs_jax._malloc import ENV_VAR, applied, release_free_memory, tune_malloc
 
@@ -614,7 +614,7 @@ def main() -> None:
         print(json.dumps(result))
         return
 
-    print(f"CPU: {_cpu_model()}; load average {os.getloadavg()}", flush=True)
+    print(f"CPU: {cpu_model()}; load average {os.getloadavg()}", flush=True)
     if args.breakdown:
         r = run_child(
             "breakdown",
@@ -680,14 +680,6 @@ def main() -> None:
             flush=True,
         )
     print(json.dumps({"rows": rows, "memory": memory}))
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(line.split(":", 1)[1].strip() for line in f if "model name" in line)
-    except (OSError, StopIteration):
-        return "unknown"
 
 
 if __name__ == "__main__":

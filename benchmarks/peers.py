@@ -58,6 +58,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from _common import cpu_model
+
 SHIFT = 16
 
 # name -> (family, variant, iterations); iterations only for FoundationStereo.
@@ -306,11 +308,7 @@ def main() -> None:
     unknown = sorted(set(names) - set(MODELS))
     if unknown:
         p.error(f"unknown models {unknown}; choose from {DEFAULT_MODELS}")
-    cpu = next(
-        (line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if "model name" in line),
-        "unknown",
-    )
-    print(f"CPU: {cpu}; {args.threads} threads; load average {os.getloadavg()}", flush=True)
+    print(f"CPU: {cpu_model()}; {args.threads} threads; load average {os.getloadavg()}", flush=True)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         pair = Path(tmp) / "pair.npz"

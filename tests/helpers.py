@@ -4,6 +4,7 @@ import sys
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from nbs_jax.model import abstract_params
@@ -59,3 +60,13 @@ def random_batch(config, seed=0):
         "disparity": rng.uniform(1, 12, (b, h, w)).astype(np.float32),
         "valid": rng.uniform(size=(b, h, w)) > 0.2,
     }
+
+
+def qkv(b, nq, nk, h, d, seed=0, dtype=jnp.float32):
+    """Random attention inputs: q (b, nq, h, d), k and v (b, nk, h, d)."""
+    ks = jax.random.split(jax.random.key(seed), 3)
+    return (
+        jax.random.normal(ks[0], (b, nq, h, d), dtype),
+        jax.random.normal(ks[1], (b, nk, h, d), dtype),
+        jax.random.normal(ks[2], (b, nk, h, d), dtype),
+    )

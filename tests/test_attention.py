@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import qkv
 
 from nbs_jax import kernels
 from nbs_jax.attention import (
@@ -24,15 +25,6 @@ EXACT = {
     "blocked": blocked_attention,
     "auto": auto_attention,
 }
-
-
-def qkv(b, nq, nk, h, d, seed=0, dtype=jnp.float32):
-    ks = jax.random.split(jax.random.key(seed), 3)
-    return (
-        jax.random.normal(ks[0], (b, nq, h, d), dtype),
-        jax.random.normal(ks[1], (b, nk, h, d), dtype),
-        jax.random.normal(ks[2], (b, nk, h, d), dtype),
-    )
 
 
 @pytest.mark.parametrize("name", sorted(EXACT))

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import qkv
 
 from nbs_jax import attention, kernels
 from nbs_jax.attention import (
@@ -55,13 +56,17 @@ def generic_kernel(tmp_path_factory):
     return path
 
 
-def qkv(b, nq, nk, h, d, seed=0, dtype=jnp.float32):
-    ks = jax.random.split(jax.random.key(seed), 3)
-    return (
-        jax.random.normal(ks[0], (b, nq, h, d), dtype),
-        jax.random.normal(ks[1], (b, nk, h, d), dtype),
-        jax.random.normal(ks[2], (b, nk, h, d), dtype),
-    )
+def _assert_fused_gradients_equal_xla(q, k, v):
+    """Jitted gradients of fused_cpu (whatever runs it) equal xla's within 1e-5."""
+    cotangent = jax.random.normal(jax.random.key(9), q.shape)
+
+    def grads(f):
+        return jax.grad(lambda *a: (f(*a) * cotangent).sum(), argnums=(0, 1, 2))(q, k, v)
+
+    # block_size 16: the backward's "rows" loops over several query blocks.
+    got = jax.jit(lambda: grads(functools.partial(fused_cpu_attention, block_size=16)))()
+    for g, want in zip(got, grads(xla_attention), strict=True):
+        np.testing.assert_allclose(g, want, rtol=1e-5, atol=1e-5)
 
 
 # (B, Nq, Nk, H, D): no length a multiple of the kernel's blocks (48 query
@@ -99,16 +104,7 @@ def test_kernel_one_thread(kernel):
 
 @pytest.mark.parametrize("shape", [(2, 37, 53, 3, 64), (2, 37, 37, 3, 32)])
 def test_fused_gradients_equal_xla(kernel, shape):
-    q, k, v = qkv(*shape, seed=3)
-    cotangent = jax.random.normal(jax.random.key(9), q.shape)
-
-    def grads(f):
-        return jax.grad(lambda *a: (f(*a) * cotangent).sum(), argnums=(0, 1, 2))(q, k, v)
-
-    # block_size 16: the backward's "rows" loops over several query blocks.
-    got = jax.jit(lambda: grads(functools.partial(fused_cpu_attention, block_size=16)))()
-    for g, want in zip(got, grads(xla_attention), strict=True):
-        np.testing.assert_allclose(g, want, rtol=1e-5, atol=1e-5)
+    _assert_fused_gradients_equal_xla(*qkv(*shape, seed=3))
 
 
 def test_fused_and_auto_lower_to_the_custom_call(kernel):
@@ -200,14 +196,7 @@ def test_fallback_without_library_equals_xla(no_library, caplog):
     assert len(warnings) == 1 and "missing.so" in warnings[0].getMessage()
     assert not kernels.available() and "missing.so" in kernels.unavailable_reason()
     np.testing.assert_allclose(got, xla_attention(q, k, v), rtol=1e-5, atol=1e-5)
-    cotangent = jax.random.normal(jax.random.key(9), q.shape)
-
-    def grads(f):
-        return jax.grad(lambda *a: (f(*a) * cotangent).sum(), argnums=(0, 1, 2))(q, k, v)
-
-    got = jax.jit(lambda: grads(functools.partial(fused_cpu_attention, block_size=16)))()
-    for g, want in zip(got, grads(xla_attention), strict=True):
-        np.testing.assert_allclose(g, want, rtol=1e-5, atol=1e-5)
+    _assert_fused_gradients_equal_xla(q, k, v)
     # "auto" is "rows" (its loop), silently.
     text = jax.jit(functools.partial(auto_attention, block_size=16)).lower(q, k, v).as_text()
     assert "while" in text and kernels.TARGET not in text
