@@ -1,6 +1,6 @@
 """Compile time of the forward and the train step, unrolled vs scanned layers.
 
-    python benchmarks/compile_time.py                   # NBS-L at 966x546 (the issue-15 figure)
+    python benchmarks/compile_time.py                   # NBS-L at 966x546, 3 runs each (issue 15)
     python benchmarks/compile_time.py --size test       # a tiny model, seconds: checks the script
     python benchmarks/compile_time.py --set model.remat=true --set model.attention=blocked
     python benchmarks/compile_time.py --parts            # where the step's compile time goes
@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -36,8 +37,8 @@ SIZES = {
     "L": ("nbs_vitl_966x546", [], "546x966"),
     "B": ("nbs_base", [], "546x966"),
     "S": ("nbs_small", [], "546x966"),
-    # Width 32, depth 8 with the decoder at (1, 2, 3, 7): scanned as 2 x (L,),
-    # 1 x (L,), 1 x (G,) and 2 x (L, G), so both unit periods are compiled.
+    # Width 32, depth 8 with the decoder at (1, 2, 3, 7) and global layers 3,
+    # 5, 7: scanned as 8 steps of one block whose scope varies, with taps inside.
     "test": (
         "nbs_tiny",
         [
@@ -140,16 +141,12 @@ def child(args: argparse.Namespace) -> dict:
     return row
 
 
-# --parts: where a ViT-L step's compile time goes. The last two rows are not
-# the paper's model: "2 segments" moves the decoder taps to (5, 23, 23, 23) so
-# that the scan needs only its two distinct units (layers 0-5 as 6 x (local),
-# 6-23 as 9 x (local, global)), an estimate of merging identical segments; "4
-# layers" keeps the decoder, loss and optimizer but has almost no encoder: the
-# part of the step that no layer layout changes.
+# --parts: where a ViT-L step's compile time goes. The last row is not the
+# paper's model: "4 layers" keeps the decoder, loss and optimizer but has
+# almost no encoder, the part of the step that no layer layout changes.
 PARTS = {
     "unrolled": (False, []),
     "scanned": (True, []),
-    "scanned, 2 segments": (True, ["model.decoder.layers=(5,23,23,23)"]),
     "4 layers, unrolled": (False, ["model.depth=4", "model.decoder.layers=(0,1,2,3)"]),
 }
 
@@ -185,13 +182,9 @@ def print_parts(args: argparse.Namespace) -> None:
         r["totals"] = total
         print(f"{label:22}| {total['grad']:7.2f} | {total['opt']:9.2f} | {total['step']:10.2f}")
     step = {k: r["totals"]["step"] for k, r in rows.items()}
-    fixed = step["4 layers, unrolled"]
     print(
-        f"train step unrolled / scanned {step['unrolled'] / step['scanned']:.2f}x, "
-        f"/ 2 segments {step['unrolled'] / step['scanned, 2 segments']:.2f}x; "
-        f"without the 4-layer step's {fixed:.1f} s (decoder, loss, optimizer): "
-        f"{(step['unrolled'] - fixed) / (step['scanned'] - fixed):.2f}x and "
-        f"{(step['unrolled'] - fixed) / (step['scanned, 2 segments'] - fixed):.2f}x"
+        f"train step unrolled / scanned {step['unrolled'] / step['scanned']:.2f}x; the 4-layer "
+        f"step (decoder, loss, optimizer, almost no encoder): {step['4 layers, unrolled']:.1f} s"
     )
     print(json.dumps({"parts": rows}))
 
@@ -210,6 +203,9 @@ def main() -> None:
     parser.add_argument(
         "--parts", action="store_true", help="ViT-L: grad, optimizer and step apart (PARTS)"
     )
+    parser.add_argument(
+        "--repeats", type=int, default=3, help="runs of each layout, alternating (medians)"
+    )
     args = parser.parse_args()
 
     if args.child:
@@ -220,35 +216,42 @@ def main() -> None:
         print_parts(args)
         return
 
-    rows = [_run_child(args, scan) for scan in (False, True)]
-    c = rows[0]["config"]
+    # Alternating layouts, so that a slow spell of a shared machine hits both.
+    runs = [[_run_child(args, scan) for scan in (False, True)] for _ in range(args.repeats)]
+    c = runs[0][0]["config"]
     h, w = c["resolution"]
     print(
         f"{c['name']} (size {args.size}) at {w}x{h}, batch 1, {c['dtype']}, attention "
-        f"{c['attention']}, remat {c['remat']} ({c['remat_policy']}); {rows[0]['backend']}"
+        f"{c['attention']}, remat {c['remat']} ({c['remat_policy']}); {runs[0][0]['backend']}; "
+        f"load average {os.getloadavg()}"
     )
-    print(f"scanned segments: {', '.join(rows[1]['segments'])}")
+    print(f"scanned segments: {', '.join(runs[0][1]['segments'])}")
     print(f"{'':12}|{'forward':^30}|{'train step':^30}")
     print(f"{'scan_layers':12}|" + f"{'lower s':>9} {'compile s':>10} {'temp GiB':>9}|" * 2)
-    for r in rows:
+    for pair in runs:
+        for r in pair:
+            print(
+                f"{'on' if r['scan_layers'] else 'off':12}|"
+                f"{r['forward_lower_s']:9.2f} {r['forward_compile_s']:10.2f} "
+                f"{_gib(r['forward_temp_bytes']):>9}|"
+                f"{r['step_lower_s']:9.2f} {r['step_compile_s']:10.2f} "
+                f"{_gib(r['step_temp_bytes']):>9}|"
+            )
+
+    def total(r: dict, key: str) -> float:
+        return r[f"{key}_lower_s"] + r[f"{key}_compile_s"]
+
+    def median(key: str, scanned: bool) -> float:
+        return statistics.median(total(pair[scanned], key) for pair in runs)
+
+    for key, label in (("forward", "forward"), ("step", "train step")):
+        off, on = median(key, False), median(key, True)
+        ratios = ", ".join(f"{total(a, key) / total(b, key):.2f}" for a, b in runs)
         print(
-            f"{'on' if r['scan_layers'] else 'off':12}|"
-            f"{r['forward_lower_s']:9.2f} {r['forward_compile_s']:10.2f} "
-            f"{_gib(r['forward_temp_bytes']):>9}|"
-            f"{r['step_lower_s']:9.2f} {r['step_compile_s']:10.2f} {_gib(r['step_temp_bytes']):>9}|"
+            f"{label}, median lower + compile: unrolled {off:.2f} s, scanned {on:.2f} s, "
+            f"{off / on:.2f}x (per run: {ratios})"
         )
-    off, on = rows
-
-    def ratio(key: str) -> float:
-        return (off[f"{key}_lower_s"] + off[f"{key}_compile_s"]) / (
-            on[f"{key}_lower_s"] + on[f"{key}_compile_s"]
-        )
-
-    print(
-        f"lower + compile, unrolled / scanned: forward {ratio('forward'):.2f}x, "
-        f"train step {ratio('step'):.2f}x"
-    )
-    print(json.dumps({"rows": rows}))
+    print(json.dumps({"runs": runs}))
 
 
 if __name__ == "__main__":

@@ -214,7 +214,9 @@ def score(config: ConfigDict, params, samples: list[dict]) -> dict[str, float]:
         if not capture:
             return model.apply({"params": params}, left, right), jnp.zeros(()), jnp.zeros(())
         pred, state = model.apply({"params": params}, left, right, mutable=["intermediates"])
-        first = next(iter(routing.captured_qk(state["intermediates"]).values()))
+        first = next(
+            iter(routing.captured_qk(state["intermediates"], model.encoder.global_layers).values())
+        )
         mass, chance = routing.routing_mass(first, disp, valid, patch, prefix)
         return pred, mass.max(), chance
 

@@ -7,9 +7,10 @@ Each case runs the real jitted train step of `nbs_jax.train.step` (loss,
 Muon-AdamW, clipping, donation) on one CPU device with a random batch:
 
 - step time: median over `--repeats` steps after a warm-up step;
-- MFU = FLOPs of one step (XLA's cost analysis of the compiled step) / step
-  time / FLOP/s of a same-dtype (fp32) matmul measured in the same process
-  (the better of a measurement before and after the steps);
+- MFU = model FLOPs of one step (XLA's cost analysis of the same step lowered
+  unrolled, with plain attention and no remat: `model_flops`) / step time /
+  FLOP/s of a same-dtype (fp32) matmul measured in the same process (the
+  better of a measurement before and after the steps);
 - the small config runs at its native 966x546; the base config at 490x280
   (half size, our reduction to keep the runtime to minutes).
 
@@ -106,13 +107,25 @@ class Case:
         }
 
 
+def model_flops(name: str, overrides: list[str]) -> float:
+    """FLOPs of one train step without recomputation: XLA's cost analysis of the
+    same step lowered with unrolled layers, plain attention and no remat. The
+    cost analysis counts a loop body once, so scanned layers or blocked
+    attention would be undercounted (a scanned ViT-S step: 0.099 TFLOP
+    against 0.332), and remat's recomputation is not model work."""
+    plain = ["model.scan_layers=false", "model.attention=xla", "model.remat=false"]
+    case = Case(name, [*overrides, *plain])
+    with jax.set_mesh(case.mesh):
+        analysis = case.step.jitted.lower(case.abstract, case.batch_spec).cost_analysis()
+    return float((analysis[0] if isinstance(analysis, (list, tuple)) else analysis)["flops"])
+
+
 def time_case(label: str, name: str, overrides: list[str], repeats: int) -> dict:
     case = Case(name, overrides)
     t0 = time.perf_counter()
     compiled = case.compile()
     compile_s = time.perf_counter() - t0
-    analysis = compiled.cost_analysis()
-    flops = float((analysis[0] if isinstance(analysis, (list, tuple)) else analysis)["flops"])
+    flops = model_flops(name, overrides)
     mm_before = matmul_flops_per_s(width=768)
     state = case.random_state()
     batch = jax.device_put(case.random_batch(), partitioning.batch_sharding(case.mesh, case.rules))

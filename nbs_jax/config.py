@@ -67,10 +67,10 @@ def base_config() -> ConfigDict:
     # "nothing_saveable" (least memory), "dots_saveable" (every matmul output)
     # or "dots_with_no_batch_dims_saveable" (projections and MLP, not attention).
     c.model.remat_policy = "nothing_saveable"
-    # Run the layers as nn.scan segments over repeated (local,) / (local,
-    # global) units (nbs_jax.layer_stack): one compiled body per segment
-    # instead of per layer. Stacked params get a leading 'layers' axis;
-    # checkpoints and init_from convert between the two layouts.
+    # Run the layers as one nn.scan over single blocks (nbs_jax.layer_stack):
+    # XLA compiles one block instead of 24, and keeps remat's barriers on
+    # XLA:CPU. Stacked params get a leading 'layers' axis; checkpoints and
+    # init_from convert between the two layouts.
     c.model.scan_layers = False
     # Options for training from scratch (nbs_jax.vit.AttentionOptions); all off
     # in the paper's configs, which start from DINOv2.

@@ -7,26 +7,20 @@ into *segments*; a segment is one `nn.scan` over `repeats` copies of a *unit*
 of `period` consecutive blocks, whose parameters carry a leading `layers`
 axis of length `repeats`:
 
-    encoder/blocks_06_11/unit_1/attn/query/kernel   (3, D, H, hd)
+    encoder/blocks_00_23/unit_0/attn/query/kernel   (24, D, H, hd)
 
-is the query kernel of layers 7, 9 and 11 (segment start 6, period 2, unit
-position 1). XLA then compiles one body per segment instead of one per layer.
+is the query kernel of all 24 layers of ViT-L (segment start 0, period 1).
 
-Where segments go (`scan_segments`). The encoder returns the final-normed
-tokens of the decoder's layers, and a scan exposes only its final carry, so
-every wanted output layer must end a segment: the layer range is cut after
-each of them. Within a cut, the unit must repeat the local/global pattern
-exactly, since `is_global` is static in a block. Greedily from the end of
-the cut, the longest tail that repeats a unit of period 1 or 2 becomes a
-segment (the shorter period wins a tie: fewer distinct bodies), and the rest
-of the cut is covered the same way. For the paper's ViT-L (depth 24, global
-7, 9, ..., 23, outputs 4, 11, 17, 23):
-
-    layers  0-4   5 x (local,)
-    layer   5     1 x (local,)
-    layers  6-11  3 x (local, global)
-    layers 12-17  3 x (local, global)
-    layers 18-23  3 x (local, global)
+Where segments go (`scan_segments`): one segment of single blocks over the
+whole depth, so XLA compiles one block, forward and backward, whatever the
+depth, the schedule or the decoder's layers. The two things that used to
+force cuts are values in the scan instead: whether a layer is global is a
+per-step flag (a `lax.cond` between the two attention scopes, which share
+all parameters), and the layers the decoder reads are written into a carried
+buffer of taps (nbs_jax.vit._Unit). Cutting the ViT-L stack wherever the
+schedule changed or a tap was read took five segments with three distinct
+bodies, and its train step compiled in 18.1 s against this layout's 9.2 s
+(benchmarks/compile_time.py).
 
 Layout conversion (`stack_layers`, `unstack_layers`, `relayout`) works on any
 pytree that mirrors the params, wherever its encoder dict sits: the params,
@@ -53,7 +47,6 @@ from jax.sharding import NamedSharding, PartitionSpec
 from nbs_jax.errors import CheckpointError, ConfigError
 
 LAYERS_AXIS = "layers"  # the logical axis of stacked parameters (replicated by default)
-MAX_PERIOD = 2  # local/global alternate: (local, global) is the longest unit needed
 
 
 class LayoutError(CheckpointError, ValueError):
@@ -98,50 +91,13 @@ def unit_name(position: int) -> str:
     return f"unit_{position}"
 
 
-def scan_segments(
-    depth: int,
-    global_layers: Sequence[int],
-    outputs: Sequence[int],
-    max_period: int = MAX_PERIOD,
-) -> tuple[Segment, ...]:
-    """The segments of a scanned encoder (see the module doc), in layer order.
-
-    Every layer lies in exactly one segment, every one of `outputs` is the last
-    layer of one, and within a segment all scan steps see the same pattern of
-    local and global blocks.
-    """
-    bad = [i for i in outputs if not 0 <= i < depth]
-    if bad:
-        raise ConfigError(f"scanned encoder: output layers {bad} are not in [0, {depth})")
-    glob = set(global_layers)
-    is_global = [i in glob for i in range(depth)]
-    segments: list[Segment] = []
-    start = 0
-    for last in sorted({*outputs, depth - 1}):
-        segments += _cover(is_global, start, last + 1, max_period)
-        start = last + 1
-    return tuple(segments)
-
-
-def _cover(is_global: list[bool], start: int, stop: int, max_period: int) -> list[Segment]:
-    """Segments covering [start, stop): the longest periodic tail, then the rest."""
-    out: list[Segment] = []
-    while stop > start:
-        best: Segment | None = None
-        for period in range(1, min(max_period, stop - start) + 1):
-            unit = is_global[stop - period : stop]
-            repeats = 1
-            while (
-                stop - (repeats + 1) * period >= start
-                and is_global[stop - (repeats + 1) * period : stop - repeats * period] == unit
-            ):
-                repeats += 1
-            if best is None or period * repeats > best.period * best.repeats:
-                best = Segment(stop - period * repeats, period, repeats)
-        assert best is not None  # period 1 always fits a non-empty range
-        out.append(best)
-        stop = best.start
-    return out[::-1]
+def scan_segments(depth: int) -> tuple[Segment, ...]:
+    """The segments of a scanned encoder of `depth` layers: one, of single
+    blocks (see the module doc). Trees in any other layout (for example a
+    checkpoint from an older cut) still convert, since names spell layouts."""
+    if depth < 1:
+        raise ConfigError(f"a scanned encoder needs at least one layer, got depth {depth}")
+    return (Segment(0, 1, depth),)
 
 
 # --------------------------------------------------------------------------- layouts

@@ -111,7 +111,6 @@ def build_encoder(model_config: ConfigDict, **overrides: Any) -> Encoder:
         # .get: configs saved before these keys existed are unrolled.
         remat_policy=model_config.get("remat_policy", "nothing_saveable"),
         scan_layers=bool(model_config.get("scan_layers", False)),
-        scan_outputs=decoder_layers(model_config, size.depth),
         dtype=parse_dtype(model_config.dtype),
         options=attention_options(model_config),
         pos_init_std=model_config.init.pos_embed_std,

@@ -25,7 +25,7 @@ prefix + h * w tokens per view.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from typing import Any
 
 import jax
@@ -126,11 +126,15 @@ def capturing(model: Any) -> Any:
     return model.clone(encoder=model.encoder.clone(options=options))
 
 
-def captured_qk(intermediates: Mapping[str, Any]) -> dict[str, tuple[jax.Array, jax.Array]]:
-    """The (q, k) that each global block sowed, by block name (`block_NN`), in
-    layer order. A scanned encoder sows per segment unit, with a leading scan
-    axis; those are split into their layers."""
+def captured_qk(
+    intermediates: Mapping[str, Any], global_layers: Collection[int]
+) -> dict[str, tuple[jax.Array, jax.Array]]:
+    """The (q, k) of each of `global_layers` (the encoder's), by block name
+    (`block_NN`), in layer order. A scanned encoder sows per segment unit, with
+    a leading scan axis, and a unit whose scope varies over the scan sows in
+    every layer: those are split into their layers and the local ones dropped."""
     blocks = intermediates["encoder"]
+    keep = {layer_stack.block_name(i) for i in global_layers}
     found = {}
     for name, node in blocks.items():
         span = layer_stack.segment_span(name)
@@ -147,7 +151,7 @@ def captured_qk(intermediates: Mapping[str, Any]) -> dict[str, tuple[jax.Array, 
             j = int(unit.removeprefix("unit_"))
             for r in range(repeats):
                 found[layer_stack.block_name(span[0] + r * period + j)] = (q[r], k[r])
-    return dict(sorted(found.items()))
+    return {name: qk for name, qk in sorted(found.items()) if name in keep}
 
 
 def aux_weight(config_aux: Any, step: jax.Array) -> jax.Array:

@@ -13,11 +13,13 @@ not tell whose token it sees. We add a learned per-view embedding (2, D) to
 every token of a view (cls and registers included) after the positional
 embedding. It is our choice: the paper does not say how views are told apart.
 
-`scan_layers` runs the layers as `nn.scan`s over repeated units of blocks
-(nbs_jax.layer_stack says which, and converts parameters between the two
-layouts): XLA compiles one body per segment instead of 24 blocks, and on
-backends that drop remat's barriers in unrolled code (XLA:CPU) the scan keeps
-them. The network and its outputs are the same.
+`scan_layers` runs the layers as one `nn.scan` over single blocks
+(nbs_jax.layer_stack, which also converts parameters between the layouts):
+XLA compiles one block instead of 24, and on backends that drop remat's
+barriers in unrolled code (XLA:CPU) the scan keeps them. A scanned block's
+scope is a per-step flag (a `lax.cond` between the local and the global
+attention, which share every parameter), and the decoder's layers are
+written into a carried buffer. The network and its outputs are the same.
 
 Under mesh rules that shard the token axis ('length', `mesh.sequence > 1`),
 the tokens of each view are padded to a multiple of the shard count and split
@@ -329,6 +331,13 @@ class Attention(nn.Module):
     dtype: jnp.dtype = jnp.float32
     options: AttentionOptions = AttentionOptions()
     capture: bool = False  # sow q and k (global blocks with options.capture_qk)
+    # With a traced scope, rematerialise the attention core: a lax.cond keeps
+    # the residuals of both scopes, (2B, H, N, N) and (B, H, 2N, 2N) scores in
+    # every layer (a scanned ViT-L step at 966x546 without remat: 85.7 GiB of
+    # temporaries, 48.5 unrolled), so only q, k and v are kept and the taken
+    # scope is recomputed (20.9 GiB). Block sets it unless its own remat
+    # already recomputes the attention.
+    remat_scope: bool = False
 
     def _inits(self, width: int) -> dict[str, nn.initializers.Initializer]:
         """Kernel initializers; the mimetic ones share one orthogonal draw between
@@ -355,12 +364,16 @@ class Attention(nn.Module):
         x: jax.Array,
         rope: tuple[jax.Array, jax.Array] | None = None,
         tokens: int | None = None,
-        joint: bool = False,
+        joint: bool | jax.Array = False,
+        views: bool = False,
     ) -> jax.Array:
         """x: (B, L, D), the layout choosing the scope (a local layer folds
-        views into B, a global one into L). With `tokens` (sequence
-        parallelism), x is (B, V, N', D) with N' the padded, sharded tokens of a
-        view and `tokens` its real ones, and `joint` chooses the scope."""
+        views into B, a global one into L). With `views`, x is (B, V, N, D)
+        and `joint` chooses the scope; it may then be a traced boolean (a
+        scanned layer whose scope varies over the scan), and both scopes are
+        compiled under a `lax.cond`. With `tokens` (sequence parallelism), x
+        is (B, V, N', D) with N' the padded, sharded tokens of a view and
+        `tokens` its real ones."""
         width = x.shape[-1]
         head_dim = width // self.num_heads
         inits = self._inits(width)
@@ -374,19 +387,24 @@ class Attention(nn.Module):
         if rope is not None:
             q, k = apply_rope(q, *rope), apply_rope(k, *rope)
         attend = get_attention(self.attention, self.block_size, self.options.remat_queries)
-        if tokens is None:
+        if tokens is None and not views:
             if self.capture:
                 self.sow("intermediates", "qk", (q, k))
             axes = ("batch", "length", "heads", "head_dim")
         else:
-            if self.capture:  # the unsharded layout's (B, V N, H, hd)
-                b, views, _, h, hd = q.shape
+            if self.capture:  # the unsharded global layout's (B, V N, H, hd)
+                b, nviews, n, h, hd = q.shape
+                real = n if tokens is None else tokens
                 self.sow("intermediates", "qk", tuple(
-                    t[:, :, :tokens].reshape(b, views * tokens, h, hd) for t in (q, k)
+                    t[:, :, :real].reshape(b, nviews * real, h, hd) for t in (q, k)
                 ))  # fmt: skip
-            attend = functools.partial(
-                sequence_parallel.attention, attend, tokens=tokens, joint=joint
-            )
+            if tokens is None:
+                scoped = functools.partial(fold_views, attend)
+            else:
+                scoped = functools.partial(sequence_parallel.attention, attend, tokens=tokens)
+            attend = scope_switch(scoped, joint)
+            if self.remat_scope and isinstance(joint, jax.Array):
+                attend = jax.checkpoint(attend, prevent_cse=False)
             axes = sequence_parallel.QKV_AXES
         if rope is not None and self.options.rope_values:
             out = relative_value_attention(attend, q, k, v, *rope)
@@ -394,6 +412,34 @@ class Attention(nn.Module):
             out = attend(q, k, v)
         out = nn.with_logical_constraint(out, axes)
         return HeadOutput(width, self.dtype, inits["out"], name="out")(out)
+
+
+def fold_views(
+    attend: Callable[..., jax.Array], q: jax.Array, k: jax.Array, v: jax.Array, *, joint: bool
+) -> jax.Array:
+    """`attend` on (B, V, N, H, hd) q, k, v: views folded into the sequence
+    (`joint`, a global layer) or into the batch (a local one)."""
+    b, views, n, h, hd = q.shape
+    shape = (b, views * n, h, hd) if joint else (b * views, n, h, hd)
+    return attend(*(t.reshape(shape) for t in (q, k, v))).reshape(q.shape)
+
+
+def scope_switch(
+    scoped: Callable[..., jax.Array], joint: bool | jax.Array
+) -> Callable[[jax.Array, jax.Array, jax.Array], jax.Array]:
+    """`scoped(q, k, v, joint=...)` for a static `joint`; for a traced one, a
+    `lax.cond` between the global and the local scope (only the taken branch
+    runs; both are compiled once, in the one body of a scan)."""
+    if isinstance(joint, bool | np.bool_):
+        return functools.partial(scoped, joint=bool(joint))
+    return lambda q, k, v: jax.lax.cond(
+        joint,
+        functools.partial(scoped, joint=True),
+        functools.partial(scoped, joint=False),
+        q,
+        k,
+        v,
+    )
 
 
 class Mlp(nn.Module):
@@ -444,11 +490,13 @@ class LayerScale(nn.Module):
 
 
 class Block(nn.Module):
-    """Pre-norm transformer block with LayerScale; `is_global` picks the attention scope."""
+    """Pre-norm transformer block with LayerScale; `is_global` picks the attention
+    scope. `is_global=None`: the scope is the call's `joint`, which may be traced
+    (one scanned body for local and global layers)."""
 
     num_heads: int
     mlp_dim: int
-    is_global: bool
+    is_global: bool | None
     attention: str = "xla"
     block_size: int = 256
     layerscale_init: float = 1e-5
@@ -457,9 +505,18 @@ class Block(nn.Module):
     # Real tokens per view when x holds them padded and sharded over the
     # sequence axis (nbs_jax.sequence_parallel); None: unsharded.
     seq_tokens: int | None = None
+    # The policy that `block_class` rematerialises this block under (None: not
+    # rematerialised), so a traced scope is recomputed only where it would be
+    # saved otherwise (Attention.remat_scope).
+    remat_policy: str | None = None
 
     @nn.compact
-    def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
+    def __call__(
+        self,
+        x: jax.Array,
+        rope: tuple[jax.Array, jax.Array] | None = None,
+        joint: jax.Array | None = None,
+    ) -> jax.Array:
         b, v, n, d = x.shape
         y = layer_norm(self.dtype, "norm1")(x)
         attn = Attention(
@@ -468,14 +525,20 @@ class Block(nn.Module):
             self.block_size,
             self.dtype,
             self.options,
-            capture=self.options.capture_qk and self.is_global,
+            # A dynamic scope sows every layer; routing.captured_qk keeps the global ones.
+            capture=self.options.capture_qk and self.is_global is not False,
+            remat_scope=self.remat_policy in (None, "dots_saveable"),
             name="attn",
         )
-        if self.seq_tokens is None:
+        if self.is_global is not None:
+            joint = self.is_global
+        elif joint is None:
+            raise ValueError("Block(is_global=None) needs the call's `joint`")
+        if self.seq_tokens is None and self.is_global is not None:
             y = y.reshape(b, v * n, d) if self.is_global else y.reshape(b * v, n, d)
             y = attn(y, rope).reshape(b, v, n, d)
         else:
-            y = attn(y, rope, tokens=self.seq_tokens, joint=self.is_global)
+            y = attn(y, rope, tokens=self.seq_tokens, joint=joint, views=True)
         x = x + LayerScale(self.layerscale_init, name="ls1")(y)
         y = Mlp(self.mlp_dim, self.dtype, name="mlp")(layer_norm(self.dtype, "norm2")(x))
         x = x + LayerScale(self.layerscale_init, name="ls2")(y)
@@ -492,12 +555,16 @@ def block_class(remat: bool, policy: str, in_scan: bool) -> type[nn.Module]:
 
 
 class _Unit(nn.Module):
-    """One scan step of a segment: `len(pattern)` consecutive blocks, with
-    `pattern[j]` telling whether block j is global. The carry is the tokens.
-    With `remat`, each block is rematerialised on its own, as in the unrolled
-    stack, so both layouts save the same residuals."""
+    """One scan step of a segment: `len(pattern)` consecutive blocks. `pattern[j]`
+    says whether block j is global, or is None when that varies over the scan
+    (the step's `joint[j]` then chooses). The carry is the tokens and the taps,
+    (K + 1, B, V, N, D): after block j the tokens are written to tap `slot[j]`,
+    the last one a scratch slot for layers that no one reads, so a scan exposes
+    any layer without ending there. With `remat`, each block is rematerialised
+    on its own, as in the unrolled stack, so both layouts save the same
+    residuals (the taps are only written: their gradient needs no residual)."""
 
-    pattern: tuple[bool, ...]
+    pattern: tuple[bool | None, ...]
     num_heads: int
     mlp_dim: int
     attention: str = "xla"
@@ -511,8 +578,13 @@ class _Unit(nn.Module):
 
     @nn.compact
     def __call__(
-        self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None
-    ) -> tuple[jax.Array, None]:
+        self,
+        carry: tuple[jax.Array, jax.Array],
+        rope: tuple[jax.Array, jax.Array] | None,
+        step: tuple[jax.Array, jax.Array],
+    ) -> tuple[tuple[jax.Array, jax.Array], None]:
+        x, taps = carry
+        joint, slot = step  # (period,) each
         block_cls = block_class(self.remat, self.remat_policy, in_scan=True)
         for j, is_global in enumerate(self.pattern):
             x = block_cls(
@@ -525,19 +597,20 @@ class _Unit(nn.Module):
                 dtype=self.dtype,
                 options=self.options,
                 seq_tokens=self.seq_tokens,
+                remat_policy=self.remat_policy if self.remat else None,
                 name=unit_name(j),
-            )(x, rope)
-        return x, None
+            )(x, rope, None if is_global is not None else joint[j])
+            taps = jax.lax.dynamic_update_index_in_dim(taps, x, slot[j], 0)
+        return (x, taps), None
 
 
 class Encoder(nn.Module):
     """DINOv2-with-registers ViT over V views. Returns the final-normed tokens of
     the requested layers, each (B, V, N, D) with N = 1 + registers + h*w.
 
-    With `scan_layers`, the layers run as the `nn.scan` segments of
-    `nbs_jax.layer_stack.scan_segments`, which end at every layer of
-    `scan_outputs` (the decoder's layers): only those layers (and the last)
-    can be requested, and they fix the parameter layout.
+    With `scan_layers`, the layers run as one `nn.scan` over single blocks
+    (`nbs_jax.layer_stack.scan_segments`): local and global layers share the
+    compiled body, and any layer can be requested.
     """
 
     width: int
@@ -555,7 +628,6 @@ class Encoder(nn.Module):
     remat: bool = False
     remat_policy: str = "nothing_saveable"  # a key of REMAT_POLICIES
     scan_layers: bool = False
-    scan_outputs: tuple[int, ...] = ()
     dtype: jnp.dtype = jnp.float32
     options: AttentionOptions = AttentionOptions()
     # Init std of the positional grid and the view embedding (DINOv2: 0.02).
@@ -667,8 +739,8 @@ class Encoder(nn.Module):
         return [outputs[i] for i in layers]
 
     def segments(self) -> tuple[Segment, ...]:
-        """The scanned layout: `nn.scan` segments ending at every `scan_outputs` layer."""
-        return scan_segments(self.depth, self.global_layers, self.scan_outputs)
+        """The scanned layout (`nbs_jax.layer_stack.scan_segments`)."""
+        return scan_segments(self.depth)
 
     def _scanned(
         self,
@@ -678,27 +750,28 @@ class Encoder(nn.Module):
         layers: Sequence[int],
         tokens: int | None = None,
     ) -> list[jax.Array]:
-        segments = self.segments()
-        ends = {seg.stop - 1 for seg in segments}
-        inside = sorted(set(layers) - ends)
-        if inside:
-            raise InputError(
-                f"a scanned encoder returns only the last layer of a segment {sorted(ends)}; "
-                f"layers {inside} lie inside one (its segments end at Encoder.scan_outputs, "
-                "the decoder's layers: model.decoder.layers)"
-            )
-        outputs = {}
-        for seg in segments:
+        wanted = sorted(set(layers))
+        slot_of = {layer: k for k, layer in enumerate(wanted)}
+        scratch = len(wanted)
+        taps = jnp.zeros((scratch + 1, *x.shape), x.dtype)
+        taps = nn.with_logical_constraint(taps, (None, "batch", "view", "length", "embed"))
+        glob = set(self.global_layers)
+        for seg in self.segments():
+            grid = [[seg.layer(r, j) for j in range(seg.period)] for r in range(seg.repeats)]
+            joint = np.array([[i in glob for i in row] for row in grid])
+            slot = np.array([[slot_of.get(i, scratch) for i in row] for row in grid], np.int32)
+            # A unit position whose scope is the same in every step keeps it static.
+            pattern = tuple(bool(col[0]) if (col == col[0]).all() else None for col in joint.T)
             stack = nn.scan(
                 _Unit,
                 variable_axes={"params": 0, "intermediates": 0},
                 split_rngs={"params": True},
-                in_axes=(nn.broadcast,),
+                in_axes=(nn.broadcast, 0),
                 length=seg.repeats,
                 metadata_params={nn.PARTITION_NAME: LAYERS_AXIS},
             )
-            x, _ = stack(
-                pattern=tuple(seg.layer(0, j) in self.global_layers for j in range(seg.period)),
+            (x, taps), _ = stack(
+                pattern=pattern,
                 num_heads=self.num_heads,
                 mlp_dim=self.mlp_dim,
                 attention=self.attention,
@@ -710,10 +783,8 @@ class Encoder(nn.Module):
                 options=self.options,
                 seq_tokens=tokens,
                 name=seg.name,
-            )(x, rope)
-            if seg.stop - 1 in layers:
-                outputs[seg.stop - 1] = _unshard(norm(x), tokens)
-        return [outputs[i] for i in layers]
+            )((x, taps), rope, (jnp.asarray(joint), jnp.asarray(slot)))
+        return [_unshard(norm(taps[slot_of[i]]), tokens) for i in layers]
 
 
 def _unshard(x: jax.Array, tokens: int | None) -> jax.Array:

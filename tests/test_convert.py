@@ -427,7 +427,7 @@ def test_scanned_config_gets_stacked_layers(hf_reg, tmp_path):
     config = hf_config("model.scan_layers=true")
     scanned = convert_dinov2(load_torch_state(path), config)
     segments = build_encoder(config.model).segments()
-    assert layout_of(scanned) == segments and len(segments) == 2  # layers 0 and 1 are outputs
+    assert layout_of(scanned) == segments and len(segments) == 1  # one scan over both layers
     stacked = stack_layers(unrolled, segments)
     for (kp, a), (_, b) in zip(flat(scanned), flat(stacked), strict=True):
         np.testing.assert_array_equal(a, b, err_msg=kp)

@@ -14,7 +14,7 @@ from jax.sharding import PartitionSpec as P
 
 from nbs_jax import routing
 from nbs_jax.config import load_config
-from nbs_jax.errors import ConfigError, InputError
+from nbs_jax.errors import ConfigError
 from nbs_jax.layer_stack import (
     Segment,
     layout_of,
@@ -27,8 +27,8 @@ from nbs_jax.model import abstract_params, build_model
 from nbs_jax.optim import matrix_specs, scale_by_muon
 from nbs_jax.vit import REMAT_POLICIES, global_layers
 
-# Depth 8 with global layers 3, 5, 7 and outputs 1, 2, 3, 7: segments
-# 2 x (L,), 1 x (L,), 1 x (G,), 2 x (L, G), so both periods are scanned.
+# Depth 8 with global layers 3, 5, 7 and the decoder at 1, 2, 3, 7: one scan
+# whose block is local in some steps and global in others, with taps inside.
 DEEP = [*TINY_MODEL, "model.depth=8", "model.decoder.layers=(1,2,3,7)"]
 BASE = [*DEEP, "resolution=(28,42)", "model.layerscale_init=1.0"]
 
@@ -37,71 +37,28 @@ def config(*overrides):
     return load_config("nbs_tiny", [*BASE, *overrides])
 
 
-def _check_valid(segments, depth, global_set, outputs):
-    layers = [s.layer(r, j) for s in segments for r in range(s.repeats) for j in range(s.period)]
-    assert sorted(layers) == list(range(depth))  # every layer exactly once
-    assert [s.start for s in segments] == sorted(s.start for s in segments)
-    ends = {s.stop - 1 for s in segments}
-    assert set(outputs) <= ends and depth - 1 in ends
-    for s in segments:  # every scan step sees the same local/global pattern
-        pattern = [s.layer(0, j) in global_set for j in range(s.period)]
-        for r in range(s.repeats):
-            assert [s.layer(r, j) in global_set for j in range(s.period)] == pattern
+def test_vit_l_is_one_segment_of_single_blocks():
+    assert global_layers("nbs", 24) == (7, 9, 11, 13, 15, 17, 19, 21, 23)
+    (segment,) = scan_segments(24)
+    assert segment == Segment(0, 1, 24) and segment.name == "blocks_00_23"
+    assert [segment.layer(r, 0) for r in range(24)] == list(range(24))
+    with pytest.raises(ConfigError, match="at least one layer"):
+        scan_segments(0)
 
 
-def test_vit_l_segments():
-    glob = global_layers("nbs", 24)
-    assert glob == (7, 9, 11, 13, 15, 17, 19, 21, 23)
-    segments = scan_segments(24, glob, (4, 11, 17, 23))
-    assert segments == (
-        Segment(0, 1, 5),  # layers 0-4: 5 x (local,)
-        Segment(5, 1, 1),  # layer 5
-        Segment(6, 2, 3),  # layers 6-11: 3 x (local, global)
-        Segment(12, 2, 3),
-        Segment(18, 2, 3),
-    )
-    assert [s.name for s in segments] == [
-        "blocks_00_04",
-        "blocks_05_05",
-        "blocks_06_11",
-        "blocks_12_17",
-        "blocks_18_23",
-    ]
-    _check_valid(segments, 24, set(glob), (4, 11, 17, 23))
-
-
-@pytest.mark.parametrize(
-    "depth, schedule, outputs",
-    [
-        (6, (1, 3, 5), (1, 3, 4, 5)),  # the demo's
-        (24, "da3", (4, 11, 17, 23)),
-        (24, "all_local", (4, 11, 17, 23)),
-        (24, "all_global", (4, 11, 17, 23)),
-        (12, "nbs", (2, 5, 8, 11)),
-        (8, "nbs", (1, 2, 3, 7)),
-        (7, (0, 2, 3), (0, 4)),  # irregular, last layer not an output
-    ],
-)
-def test_segments_are_valid(depth, schedule, outputs):
-    glob = global_layers(schedule, depth)
-    segments = scan_segments(depth, glob, outputs)
-    _check_valid(segments, depth, set(glob), outputs)
-
-
-def test_demo_segments_and_shorter_period_wins_ties():
-    assert scan_segments(6, (1, 3, 5), (1, 3, 4, 5)) == (
-        Segment(0, 2, 1),
-        Segment(2, 2, 1),
-        Segment(4, 1, 1),
-        Segment(5, 1, 1),
-    )
-    # Four local layers tile as 4 x (L,) or 2 x (L, L): one body, not two.
-    assert scan_segments(4, (), (3,)) == (Segment(0, 1, 4),)
-
-
-def test_bad_outputs_are_a_config_error():
-    with pytest.raises(ConfigError, match=r"output layers \[24\]"):
-        scan_segments(24, (), (4, 24))
+def test_older_scanned_layouts_convert_to_the_current_one():
+    # The cut this module made before (segments ending at the decoder's layers
+    # and at schedule changes), as an older checkpoint holds it.
+    old = (Segment(0, 1, 1), Segment(1, 2, 1), Segment(3, 1, 1))
+    tree = _tree(depth=4)
+    stored = stack_layers(tree, old)
+    assert layout_of(stored) == old
+    new = scan_segments(4)
+    moved = relayout(stored, layout_of(stored), new)
+    want = stack_layers(tree, new)
+    assert jax.tree.structure(moved) == jax.tree.structure(want)
+    for a, b in zip(jax.tree.leaves(moved), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def _tree(seed=0, depth=4):
@@ -214,7 +171,7 @@ def test_scanned_params_are_the_unrolled_ones_stacked(models):
     assert jax.tree.structure(nn.unbox(boxed)) == jax.tree.structure(stacked)
     for want, got in zip(jax.tree.leaves(nn.unbox(boxed)), jax.tree.leaves(stacked), strict=True):
         assert want.shape == got.shape
-    query = nn.get_partition_spec(boxed)["encoder"]["blocks_04_07"]["unit_1"]["attn"]["query"]
+    query = nn.get_partition_spec(boxed)["encoder"]["blocks_00_07"]["unit_0"]["attn"]["query"]
     assert query["kernel"] == P("layers", "embed", "heads", "head_dim")
     n = lambda tree: sum(x.size for x in jax.tree.leaves(tree))
     assert n(stacked) == n(params)
@@ -269,20 +226,44 @@ def test_remat_policies(models):
             p = stacked if scan else unstack_layers(stacked)
             forward = jax.make_jaxpr(lambda p, m=model: m.apply({"params": p}, left, right))
             found = _remat_policies(forward(p).jaxpr)
+            blocks = [f for f in found if f is REMAT_POLICIES[policy]]
             # One rematerialised block per layer unrolled, per unit position scanned.
             bodies = sum(s.period for s in model.encoder.segments()) if scan else cfg.model.depth
-            assert len(found) == bodies, (policy, scan, len(found))
-            assert all(f is REMAT_POLICIES[policy] for f in found), (policy, scan)
+            assert len(blocks) == bodies, (policy, scan, len(found))
+            # A scanned block whose scope varies recomputes its attention core
+            # (policy None) where the block's own policy would save the scores.
+            inner = 1 if scan and policy == "dots_saveable" else 0
+            assert found.count(None) == inner == len(found) - len(blocks), (policy, scan, found)
+    # Without remat, only the attention core of the varying scope is recomputed.
+    forward = jax.make_jaxpr(lambda p: build_model(scanned).apply({"params": p}, left, right))
+    assert _remat_policies(forward(stacked).jaxpr) == [None]
     with pytest.raises(ConfigError, match="model.remat_policy must be one of .*dots_saveable"):
         build_model(config("model.remat=true", "model.remat_policy=everything"))
 
 
-def test_a_scanned_encoder_returns_only_segment_ends(models):
-    _, scanned, _, stacked = models
-    encoder = build_model(scanned).encoder
+@pytest.mark.parametrize("layers", [(3, 5), (7, 0, 0, 4)])
+def test_a_scanned_encoder_returns_any_layer(models, layers):
+    # Taps inside the scan, in any order and repeated: the unrolled outputs.
+    unrolled, scanned, params, stacked = models
     images = jnp.stack(_images(), axis=1)
-    with pytest.raises(InputError, match=r"layers \[5\] lie inside one"):
-        encoder.apply({"params": stacked["encoder"]}, images, (3, 5))
+    run = lambda cfg, p: build_model(cfg).encoder.apply({"params": p["encoder"]}, images, layers)
+    got, want = run(scanned, stacked), run(unrolled, params)
+    assert len(got) == len(layers)
+    assert _max_rel(got, want) < 1e-6
+
+
+@pytest.mark.parametrize("schedule", ["all_local", "all_global", "nbs"])
+def test_only_a_varying_scope_is_a_cond(schedule):
+    # No lax.cond when every layer has the same scope; the same network either way.
+    unrolled = config(f"model.attention_schedule={schedule}")
+    scanned = config(f"model.attention_schedule={schedule}", "model.scan_layers=true")
+    params = random_params(unrolled)
+    stacked = stack_layers(params, build_model(scanned).encoder.segments())
+    left, right = _images()
+    out = lambda cfg, p: build_model(cfg).apply({"params": p}, left, right)
+    jaxpr = jax.make_jaxpr(lambda p: out(scanned, p))(stacked)
+    assert ("cond[" in str(jaxpr)) == (schedule == "nbs")
+    assert _max_rel(out(scanned, stacked), out(unrolled, params)) < 1e-6
 
 
 def test_captured_qk_are_named_by_layer_in_both_layouts(models):
@@ -292,7 +273,7 @@ def test_captured_qk_are_named_by_layer_in_both_layouts(models):
     def captured(cfg, p):
         model = routing.capturing(build_model(cfg))
         run = jax.jit(lambda p: model.apply({"params": p}, left, right, mutable=["intermediates"]))
-        return routing.captured_qk(run(p)[1]["intermediates"])
+        return routing.captured_qk(run(p)[1]["intermediates"], model.encoder.global_layers)
 
     got, want = captured(scanned, stacked), captured(unrolled, params)
     assert list(got) == list(want) == ["block_03", "block_05", "block_07"]

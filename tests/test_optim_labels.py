@@ -158,7 +158,7 @@ def test_scanned_vit_l_gets_the_labels_of_its_unrolled_layers():
     config.model.scan_layers = True
     scanned = nn.unbox(abstract_params(config))
     segments = layer_stack.layout_of(scanned)
-    assert [s.name for s in segments][-1] == "blocks_18_23"
+    assert [s.name for s in segments] == ["blocks_00_23"]
     labels, specs = _flat(param_labels(scanned)), _flat(matrix_specs(scanned))
     want, want_specs = expected_labels(False), _flat(matrix_specs(vit_l_params()))
     paths = set()

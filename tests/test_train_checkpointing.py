@@ -249,8 +249,8 @@ def test_a_scanned_checkpoint_restores_unrolled_and_back(tmp_path):
     unrolled.save(tmp_path / "unrolled", as_unrolled)
     back = scanned.restore(tmp_path / "unrolled")
     _assert_trees_equal(jax.device_get(back), host)
-    stack = back.params["encoder"]["blocks_04_07"]["unit_1"]["attn"]["query"]["kernel"]
-    assert stack.shape[0] == 2 and stack.sharding.spec == P(None, "fsdp", None, None)
+    stack = back.params["encoder"]["blocks_00_07"]["unit_0"]["attn"]["query"]["kernel"]
+    assert stack.shape[0] == 8 and stack.sharding.spec == P(None, "fsdp", None, None)
 
     # The inference loader converts too.
     _, params = load_checkpoint(tmp_path / "scanned", unrolled.config)

@@ -162,16 +162,16 @@ def test_scanned_layers_shard_like_unrolled_ones_with_the_layers_axis_whole():
     assert ("layers", None) in rules
     tx, _ = build_optimizer(config, abstract_params(model, config))
     abstract, shardings = state_shardings(model, config, tx, mesh, rules)
-    stack = shardings.params["encoder"]["blocks_04_07"]["unit_1"]
-    query = abstract.params["encoder"]["blocks_04_07"]["unit_1"]["attn"]["query"]["kernel"]
-    assert query.shape == (2, 32, 2, 16)  # layers 5 and 7
+    stack = shardings.params["encoder"]["blocks_00_07"]["unit_0"]
+    query = abstract.params["encoder"]["blocks_00_07"]["unit_0"]["attn"]["query"]["kernel"]
+    assert query.shape == (8, 32, 2, 16)  # all 8 layers
     assert stack["attn"]["query"]["kernel"].spec == P(None, "fsdp", "tensor", None)
     assert stack["attn"]["out"]["kernel"].spec == P(None, "tensor", None, "fsdp")
     assert stack["mlp"]["fc1"]["kernel"].spec == P(None, "fsdp", "tensor")
     assert stack["norm1"]["scale"].spec == P(None, "fsdp")  # the fsdp fallback
     # The optimizer state of a stacked leaf (Muon's momentum here) is laid out like it.
     flat = jax.tree_util.tree_flatten_with_path(shardings.opt_state)[0]
-    momenta = [s for p, s in flat if path_str(p).endswith("blocks_04_07/unit_1/mlp/fc1/kernel")]
+    momenta = [s for p, s in flat if path_str(p).endswith("blocks_00_07/unit_0/mlp/fc1/kernel")]
     assert momenta and all(s.spec == P(None, "fsdp", "tensor") for s in momenta)
     # The fsdp fallback never splits the layers axis, even where it is the largest.
     spec = partitioning.mesh_spec(P("layers", "norm"), (8, 4), mesh, rules, fsdp_min_size=1)

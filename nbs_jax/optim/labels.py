@@ -1,7 +1,7 @@
 """Which optimizer, matrix view and weight decay each parameter gets, by path.
 
 Paths are the '/'-joined flax names, e.g. `encoder/block_03/attn/query/kernel`
-(or, scanned, `encoder/blocks_06_11/unit_1/attn/query/kernel`).
+(or, scanned, `encoder/blocks_00_23/unit_0/attn/query/kernel`).
 Muon takes the transformer blocks' weight matrices, the layers it was designed
 for (Jordan 2024; Liu et al. 2025). Everything else goes to AdamW: the patch
 embedding and the positional grid (input layers, whose gradients are not

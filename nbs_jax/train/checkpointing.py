@@ -129,7 +129,7 @@ class TrainCheckpointer:
         except LayoutError as e:
             raise CheckpointError(
                 f"{directory}: this run's model cannot take the checkpoint's layer layout ({e}); "
-                "was it saved with another model.depth or decoder.layers?"
+                "was it saved with another model.depth?"
             ) from e
         try:
             restored = self.manager.restore(

@@ -109,7 +109,9 @@ def make_loss_fn(model: NBS, config: ConfigDict) -> Callable[..., tuple[jax.Arra
             ce = jnp.mean(jnp.stack([
                 routing.attention_aux_loss(qk, batch["disparity"], batch["valid"],
                                            model.encoder.patch_size, prefix, aux.head)
-                for qk in routing.captured_qk(state["intermediates"]).values()
+                for qk in routing.captured_qk(
+                    state["intermediates"], model.encoder.global_layers
+                ).values()
             ]))  # fmt: skip
             weight = routing.aux_weight(aux, step)
             loss = loss + weight * ce
