@@ -784,7 +784,8 @@ class Encoder(nn.Module):
                 seq_tokens=tokens,
                 name=seg.name,
             )((x, taps), rope, (jnp.asarray(joint), jnp.asarray(slot)))
-        return [_unshard(norm(taps[slot_of[i]]), tokens) for i in layers]
+        normed = norm(taps[:scratch])  # one LayerNorm over all the taps
+        return [_unshard(normed[slot_of[i]], tokens) for i in layers]
 
 
 def _unshard(x: jax.Array, tokens: int | None) -> jax.Array:
