@@ -430,7 +430,7 @@ def scope_switch(
     """`scoped(q, k, v, joint=...)` for a static `joint`; for a traced one, a
     `lax.cond` between the global and the local scope (only the taken branch
     runs; both are compiled once, in the one body of a scan)."""
-    if isinstance(joint, bool | np.bool_):
+    if not isinstance(joint, jax.Array):
         return functools.partial(scoped, joint=bool(joint))
     return lambda q, k, v: jax.lax.cond(
         joint,
@@ -555,16 +555,15 @@ def block_class(remat: bool, policy: str, in_scan: bool) -> type[nn.Module]:
 
 
 class _Unit(nn.Module):
-    """One scan step of a segment: `len(pattern)` consecutive blocks. `pattern[j]`
-    says whether block j is global, or is None when that varies over the scan
-    (the step's `joint[j]` then chooses). The carry is the tokens and the taps,
-    (K + 1, B, V, N, D): after block j the tokens are written to tap `slot[j]`,
-    the last one a scratch slot for layers that no one reads, so a scan exposes
-    any layer without ending there. With `remat`, each block is rematerialised
-    on its own, as in the unrolled stack, so both layouts save the same
+    """One scan step: a block, global when `is_global`, or, when that is None
+    (the scope varies over the scan), when the step's `joint` says so. The
+    carry is the tokens and the taps, (K + 1, B, V, N, D): the block's output
+    is written to tap `slot`, the last one a scratch slot for layers that no
+    one reads, so the scan exposes any layer. With `remat` the block is
+    rematerialised as in the unrolled stack, so both layouts save the same
     residuals (the taps are only written: their gradient needs no residual)."""
 
-    pattern: tuple[bool | None, ...]
+    is_global: bool | None
     num_heads: int
     mlp_dim: int
     attention: str = "xla"
@@ -584,24 +583,21 @@ class _Unit(nn.Module):
         step: tuple[jax.Array, jax.Array],
     ) -> tuple[tuple[jax.Array, jax.Array], None]:
         x, taps = carry
-        joint, slot = step  # (period,) each
-        block_cls = block_class(self.remat, self.remat_policy, in_scan=True)
-        for j, is_global in enumerate(self.pattern):
-            x = block_cls(
-                self.num_heads,
-                self.mlp_dim,
-                is_global=is_global,
-                attention=self.attention,
-                block_size=self.block_size,
-                layerscale_init=self.layerscale_init,
-                dtype=self.dtype,
-                options=self.options,
-                seq_tokens=self.seq_tokens,
-                remat_policy=self.remat_policy if self.remat else None,
-                name=unit_name(j),
-            )(x, rope, None if is_global is not None else joint[j])
-            taps = jax.lax.dynamic_update_index_in_dim(taps, x, slot[j], 0)
-        return (x, taps), None
+        joint, slot = step
+        x = block_class(self.remat, self.remat_policy, in_scan=True)(
+            self.num_heads,
+            self.mlp_dim,
+            is_global=self.is_global,
+            attention=self.attention,
+            block_size=self.block_size,
+            layerscale_init=self.layerscale_init,
+            dtype=self.dtype,
+            options=self.options,
+            seq_tokens=self.seq_tokens,
+            remat_policy=self.remat_policy if self.remat else None,
+            name=unit_name(0),
+        )(x, rope, None if self.is_global is not None else joint)
+        return (x, jax.lax.dynamic_update_index_in_dim(taps, x, slot, 0)), None
 
 
 class Encoder(nn.Module):
@@ -755,35 +751,33 @@ class Encoder(nn.Module):
         scratch = len(wanted)
         taps = jnp.zeros((scratch + 1, *x.shape), x.dtype)
         taps = nn.with_logical_constraint(taps, (None, "batch", "view", "length", "embed"))
+        (segment,) = self.segments()  # one scan of single blocks (layer_stack)
         glob = set(self.global_layers)
-        for seg in self.segments():
-            grid = [[seg.layer(r, j) for j in range(seg.period)] for r in range(seg.repeats)]
-            joint = np.array([[i in glob for i in row] for row in grid])
-            slot = np.array([[slot_of.get(i, scratch) for i in row] for row in grid], np.int32)
-            # A unit position whose scope is the same in every step keeps it static.
-            pattern = tuple(bool(col[0]) if (col == col[0]).all() else None for col in joint.T)
-            stack = nn.scan(
-                _Unit,
-                variable_axes={"params": 0, "intermediates": 0},
-                split_rngs={"params": True},
-                in_axes=(nn.broadcast, 0),
-                length=seg.repeats,
-                metadata_params={nn.PARTITION_NAME: LAYERS_AXIS},
-            )
-            (x, taps), _ = stack(
-                pattern=pattern,
-                num_heads=self.num_heads,
-                mlp_dim=self.mlp_dim,
-                attention=self.attention,
-                block_size=self.block_size,
-                layerscale_init=self.layerscale_init,
-                remat=self.remat,
-                remat_policy=self.remat_policy,
-                dtype=self.dtype,
-                options=self.options,
-                seq_tokens=tokens,
-                name=seg.name,
-            )((x, taps), rope, (jnp.asarray(joint), jnp.asarray(slot)))
+        joint = np.array([i in glob for i in range(self.depth)])
+        slot = np.array([slot_of.get(i, scratch) for i in range(self.depth)], np.int32)
+        stack = nn.scan(
+            _Unit,
+            variable_axes={"params": 0, "intermediates": 0},
+            split_rngs={"params": True},
+            in_axes=(nn.broadcast, 0),
+            length=segment.repeats,
+            metadata_params={nn.PARTITION_NAME: LAYERS_AXIS},
+        )
+        (_, taps), _ = stack(
+            # A scope that is the same in every layer stays static (no cond).
+            is_global=bool(joint[0]) if (joint == joint[0]).all() else None,
+            num_heads=self.num_heads,
+            mlp_dim=self.mlp_dim,
+            attention=self.attention,
+            block_size=self.block_size,
+            layerscale_init=self.layerscale_init,
+            remat=self.remat,
+            remat_policy=self.remat_policy,
+            dtype=self.dtype,
+            options=self.options,
+            seq_tokens=tokens,
+            name=segment.name,
+        )((x, taps), rope, (jnp.asarray(joint), jnp.asarray(slot)))
         normed = norm(taps[:scratch])  # one LayerNorm over all the taps
         return [_unshard(normed[slot_of[i]], tokens) for i in layers]
 
