@@ -181,6 +181,25 @@ inline __m512 Exp(__m512 x) {
   return _mm512_scalef_ps(y, n);
 }
 
+// acc[0:R, 0:16 NZ] += A[0:R, 0:n] B[0:n, 0:16 NZ]: per step one row of B
+// in NZ zmm, broadcast-FMA'd with each of the R rows' element. The shared
+// inner loop of QkBlock (A = Q, B = K^T) and PvBlock (A = P, B = V).
+template <int R, int NZ>
+inline void FmaPanel(const float* a, int64_t lda, const float* b, int64_t ldb, int64_t n,
+                     __m512 (&acc)[R][NZ]) {
+  for (int64_t i = 0; i < n; ++i) {
+    __m512 row[NZ];
+#pragma GCC unroll 4
+    for (int z = 0; z < NZ; ++z) row[z] = _mm512_load_ps(b + i * ldb + z * kLanes);
+#pragma GCC unroll 8
+    for (int r = 0; r < R; ++r) {
+      const __m512 x = _mm512_set1_ps(a[r * lda + i]);
+#pragma GCC unroll 4
+      for (int z = 0; z < NZ; ++z) acc[r][z] = _mm512_fmadd_ps(x, row[z], acc[r][z]);
+    }
+  }
+}
+
 // S[0:R, 0:16 NZ] = Q[0:R] K^T[:, strip]; rmax[r] = max(rmax[r], row r), the
 // last zmm's lanes masked by `last` (padded keys).
 template <int R, int NZ>
@@ -191,17 +210,7 @@ inline void QkBlock(const float* q, int64_t ldq, const float* kt, int64_t ldk, i
   for (int r = 0; r < R; ++r)
 #pragma GCC unroll 4
     for (int z = 0; z < NZ; ++z) acc[r][z] = _mm512_setzero_ps();
-  for (int64_t d = 0; d < dim; ++d) {
-    __m512 b[NZ];
-#pragma GCC unroll 4
-    for (int z = 0; z < NZ; ++z) b[z] = _mm512_load_ps(kt + d * ldk + z * kLanes);
-#pragma GCC unroll 8
-    for (int r = 0; r < R; ++r) {
-      const __m512 a = _mm512_set1_ps(q[r * ldq + d]);
-#pragma GCC unroll 4
-      for (int z = 0; z < NZ; ++z) acc[r][z] = _mm512_fmadd_ps(a, b[z], acc[r][z]);
-    }
-  }
+  FmaPanel<R, NZ>(q, ldq, kt, ldk, dim, acc);
 #pragma GCC unroll 8
   for (int r = 0; r < R; ++r) {
     __m512 m = _mm512_load_ps(rmax + r * kLanes);
@@ -224,17 +233,7 @@ inline void PvBlock(const float* p, int64_t ldp, const float* v, int64_t ldv, in
 #pragma GCC unroll 4
     for (int z = 0; z < NZ; ++z)
       acc[r][z] = first ? _mm512_setzero_ps() : _mm512_load_ps(acc_out + r * ldo + z * kLanes);
-  for (int64_t j = 0; j < keys; ++j) {
-    __m512 b[NZ];
-#pragma GCC unroll 4
-    for (int z = 0; z < NZ; ++z) b[z] = _mm512_load_ps(v + j * ldv + z * kLanes);
-#pragma GCC unroll 8
-    for (int r = 0; r < R; ++r) {
-      const __m512 a = _mm512_set1_ps(p[r * ldp + j]);
-#pragma GCC unroll 4
-      for (int z = 0; z < NZ; ++z) acc[r][z] = _mm512_fmadd_ps(a, b[z], acc[r][z]);
-    }
-  }
+  FmaPanel<R, NZ>(p, ldp, v, ldv, keys, acc);
 #pragma GCC unroll 8
   for (int r = 0; r < R; ++r)
 #pragma GCC unroll 4
