@@ -68,14 +68,10 @@ def _temp_bytes(compiled) -> int | None:
 def child(args: argparse.Namespace) -> dict:
     import jax
     import jax.numpy as jnp
+    from train_step import Case
 
-    from nbs_jax.config import load_config, parse_resolution
-    from nbs_jax.model import build_model
-    from nbs_jax.optim import build_optimizer
-    from nbs_jax.train import mesh as mesh_lib
-    from nbs_jax.train import partitioning
-    from nbs_jax.train.state import abstract_params, state_shardings
-    from nbs_jax.train.step import make_train_step
+    from nbs_jax.config import parse_resolution
+    from nbs_jax.train.state import abstract_params
 
     name, size_overrides, default_resolution = SIZES[args.size]
     h, w = parse_resolution(args.resolution or default_resolution)
@@ -83,15 +79,11 @@ def child(args: argparse.Namespace) -> dict:
         *size_overrides,
         f"resolution=({h},{w})",
         "train.batch_size=1",
-        "train.microbatches=1",
-        "mesh.data=1",
         *args.set,
         f"model.scan_layers={args.scan}",  # last: the one thing the two runs differ in
     ]
-    config = load_config(name, overrides)
-    model = build_model(config)
-    mesh = mesh_lib.make_mesh(config.mesh, jax.devices()[:1])
-    rules = partitioning.logical_rules(config.mesh, mesh)
+    case = Case(name, overrides)  # the real train step on one device, abstract inputs
+    config, model, tx = case.config, case.model, case.tx
     row = {"scan_layers": args.scan}
     if args.scan:
         row["segments"] = [f"{s.name}: {s.repeats} x {s.period}" for s in model.encoder.segments()]
@@ -103,17 +95,8 @@ def child(args: argparse.Namespace) -> dict:
     compiled, row["forward_compile_s"] = _timed(lowered.compile)
     row["forward_temp_bytes"] = _temp_bytes(compiled)
 
-    tx, schedules = build_optimizer(config, params)
-    abstract, shardings = state_shardings(model, config, tx, mesh, rules)
-    step = make_train_step(model, config, tx, schedules, mesh, rules, shardings)
-    batch = {
-        "left": jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8),
-        "right": jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8),
-        "disparity": jax.ShapeDtypeStruct((1, h, w), jnp.float32),
-        "valid": jax.ShapeDtypeStruct((1, h, w), jnp.bool_),
-    }
-    with jax.set_mesh(mesh):
-        lowered, row["step_lower_s"] = _timed(lambda: step.jitted.lower(abstract, batch))
+    lowered, row["step_lower_s"] = _timed(case.lower)
+    with jax.set_mesh(case.mesh):
         compiled, row["step_compile_s"] = _timed(lowered.compile)
     if args.parts:
         # The step's two big pieces on their own: the model's forward and
@@ -172,7 +155,7 @@ def _gib(n: int | None) -> str:
 
 def print_parts(args: argparse.Namespace) -> None:
     if args.size != "L":
-        raise SystemExit("--parts is defined for --size L (its rows move ViT-L's decoder taps)")
+        raise SystemExit("--parts is defined for --size L (its 4-layer row is a ViT-L probe)")
     print(f"load average {os.getloadavg()}; lower + compile seconds, fresh process per row")
     print(f"{'':22}| {'grad':>7} | {'optimizer':>9} | {'train step':>10}")
     rows = {}

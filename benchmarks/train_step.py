@@ -79,9 +79,14 @@ class Case:
             "valid": jax.ShapeDtypeStruct((b, h, w), jnp.bool_),
         }
 
-    def compile(self):
+    def lower(self):
         with jax.set_mesh(self.mesh):
-            return self.step.jitted.lower(self.abstract, self.batch_spec).compile()
+            return self.step.jitted.lower(self.abstract, self.batch_spec)
+
+    def compile(self):
+        lowered = self.lower()
+        with jax.set_mesh(self.mesh):
+            return lowered.compile()
 
     def random_state(self, seed: int = 0) -> TrainState:
         # Random weights from numpy: timing does not need the real initialisers,
@@ -114,9 +119,7 @@ def model_flops(name: str, overrides: list[str]) -> float:
     attention would be undercounted (a scanned ViT-S step: 0.099 TFLOP
     against 0.332), and remat's recomputation is not model work."""
     plain = ["model.scan_layers=false", "model.attention=xla", "model.remat=false"]
-    case = Case(name, [*overrides, *plain])
-    with jax.set_mesh(case.mesh):
-        analysis = case.step.jitted.lower(case.abstract, case.batch_spec).cost_analysis()
+    analysis = Case(name, [*overrides, *plain]).lower().cost_analysis()
     return float((analysis[0] if isinstance(analysis, (list, tuple)) else analysis)["flops"])
 
 
