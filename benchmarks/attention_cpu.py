@@ -55,7 +55,7 @@ def main() -> None:
     import numpy as np
 
     from nbs_jax import kernels
-    from nbs_jax.attention import get_attention, xla_attention
+    from nbs_jax.ops.attention import get_attention, xla_attention
 
     kernel = kernels.available()
     print(f"CPU: {cpu_model()} ({os.cpu_count()} cores); load average {os.getloadavg()}")

@@ -13,7 +13,7 @@ is not what the right view shows at x - d (or x - d leaves the image). Rows:
 - `model` (with --checkpoint): `Predictor(lr_check=...)`, the second pass on
   the mirrored, swapped pair, as `nbs predict --lr-check` runs it; also the
   sparsification AUC of its EPE ranked by the confidence, beside the oracle
-  ranking's and a random one's (`nbs_jax.metrics.sparsification`).
+  ranking's and a random one's (`nbs_jax.eval.metrics.sparsification`).
 
 Precision and recall of the occlusion mask (disagreement > threshold) against
 ~nocc are pooled over all pixels of all pairs, for each --thresholds value.
@@ -82,8 +82,8 @@ def main() -> None:
     parser.add_argument("--figure", help="with --checkpoint: draw pair 0 to this PNG")
     args = parser.parse_args()
 
-    from nbs_jax import metrics
     from nbs_jax.data.synthetic import SyntheticStereo
+    from nbs_jax.eval import metrics
     from nbs_jax.inference.confidence import LRCheck, lr_consistency, lr_disagreement
 
     source = SyntheticStereo.from_spec(args.data)

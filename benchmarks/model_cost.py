@@ -188,7 +188,7 @@ def _harvest(model, params, left, right) -> tuple[list[Call], list[tuple]]:
     import flax.linen as nn
     import jax
 
-    from nbs_jax import vit
+    from nbs_jax.model import vit
 
     calls: list[Call] = []
     attention_shapes: list[tuple] = []
@@ -214,7 +214,7 @@ def _harvest(model, params, left, right) -> tuple[list[Call], list[tuple]]:
     with mock.patch.object(vit, "get_attention", recording), nn.intercept_methods(interceptor):
         jax.eval_shape(lambda p, a, b: model.apply({"params": p}, a, b), params, left, right)
     if not attention_shapes:
-        raise RuntimeError("nbs_jax.vit no longer calls get_attention; update the breakdown")
+        raise RuntimeError("nbs_jax.model.vit no longer calls get_attention; update the breakdown")
     return calls, attention_shapes
 
 
@@ -247,7 +247,7 @@ def _attention_core_as_sum() -> Iterator[list[int]]:
     k projections alive (a core returning v alone would let XLA drop them)."""
     from unittest import mock
 
-    from nbs_jax import vit
+    from nbs_jax.model import vit
 
     used = [0]
 
@@ -267,7 +267,7 @@ def _decoder_parts(calls: list[Call], params):
     decoder's own submodules, in dpt.py's order, and the decoder's inputs."""
     import jax
 
-    from nbs_jax.dpt import _resize
+    from nbs_jax.model.dpt import _resize
 
     (dpt_call,) = [c for c in calls if c.path == ("decoder",)]
     dpt = dpt_call.module
@@ -312,10 +312,10 @@ def child_breakdown(args: argparse.Namespace) -> dict:
     import jax
     import numpy as np
 
-    from nbs_jax.attention import get_attention, xla_attention
     from nbs_jax.cost import forward_cost, xla_flops
     from nbs_jax.inference.predictor import model_forward
-    from nbs_jax.pos_embed import resample_grid
+    from nbs_jax.model.pos_embed import resample_grid
+    from nbs_jax.ops.attention import get_attention, xla_attention
 
     config, model, params, left, right = _build(args)
     cost = forward_cost(config)
@@ -373,7 +373,7 @@ def child_breakdown(args: argparse.Namespace) -> dict:
     expected = np.asarray(jax.jit(decoder)(tokens))
     if not np.allclose(composed, expected, rtol=1e-4, atol=1e-5):
         raise RuntimeError(
-            "the DPT parts no longer compose to nbs_jax.dpt.DPT (max diff "
+            "the DPT parts no longer compose to nbs_jax.model.dpt.DPT (max diff "
             f"{np.abs(composed - expected).max():.2e}); update _decoder_parts"
         )
     parts += [

@@ -1,6 +1,6 @@
 """Muon-AdamW against plain AdamW on a small ViT, each at its best learning rate.
 
-The model is the project's real encoder (`nbs_jax.vit.Encoder`: patch
+The model is the project's real encoder (`nbs_jax.model.vit.Encoder`: patch
 embedding, positional grid, cls token, pre-norm blocks with LayerScale) at a
 small width (64, 4 blocks, 4 heads), with a linear head on the cls token. It
 classifies procedural 24x24 images of one of eight shapes (circle, ring,
@@ -33,8 +33,8 @@ import numpy as np
 import optax
 
 from nbs_jax.config import base_config
+from nbs_jax.model.vit import Encoder
 from nbs_jax.optim import build_optimizer
-from nbs_jax.vit import Encoder
 
 SIZE = 24
 SHAPES = ("circle", "ring", "square", "frame", "triangle", "cross", "plus", "bar")

@@ -20,7 +20,7 @@ settings that were used. N devices are simulated CPU devices
 (`--xla_force_host_platform_device_count`), one subprocess per case, laid out
 as `mesh.sequence` = S (`--sequence N:S`, default 4 for 8 and 16 devices) times
 `mesh.fsdp` = N / S: the tokens of each view are split S ways in every layer
-(sequence parallelism, nbs_jax.sequence_parallel) and parameters, gradients
+(sequence parallelism, nbs_jax.model.sequence_parallel) and parameters, gradients
 and optimizer state N / S ways, with one pair per fsdp shard (batch N / S).
 Each row names its mesh.
 """

@@ -26,7 +26,7 @@ from etils import epath
 
 from nbs_jax.config import ConfigDict, config_from_dict, config_to_dict
 from nbs_jax.errors import CheckpointError
-from nbs_jax.layer_stack import layout_of, relayout
+from nbs_jax.model.scan import layout_of, relayout
 
 CHECKPOINT_SUBDIR = "checkpoints"
 
@@ -150,7 +150,7 @@ def saved_tree(item: str | Path) -> Any:
 def load_checkpoint(path: str | Path, config: ConfigDict | None = None) -> tuple[ConfigDict, Any]:
     """Restores (config, params) as host numpy arrays; validates them against
     the model that the (saved or given) config builds, after moving them to
-    that model's layer layout (scanned or unrolled, `nbs_jax.layer_stack`)."""
+    that model's layer layout (scanned or unrolled, `nbs_jax.model.scan`)."""
     from nbs_jax.model import abstract_params  # model imports config; avoid a cycle
 
     root, step = find_checkpoint(path)

@@ -40,7 +40,7 @@ def base_config() -> ConfigDict:
     c.resolution = (546, 966)
 
     c.model = ConfigDict()
-    c.model.size = "L"  # one of nbs_jax.vit.VIT_SIZES; width etc. follow from it
+    c.model.size = "L"  # one of nbs_jax.model.vit.VIT_SIZES; width etc. follow from it
     # Non-zero values override the size's width/depth/heads/MLP width.
     c.model.width = 0
     c.model.depth = 0
@@ -54,25 +54,25 @@ def base_config() -> ConfigDict:
     # "nbs" (paper), "da3" (Depth Anything 3), "all_local", "all_global", or a
     # tuple of 0-based global layer indices.
     c.model.attention_schedule = "nbs"
-    c.model.attention = "xla"  # nbs_jax.attention.IMPLEMENTATIONS
+    c.model.attention = "xla"  # nbs_jax.ops.attention.IMPLEMENTATIONS
     c.model.attention_block_size = 256  # key/query block for "blocked"; 256 is fastest on CPU
     # "blocked" only: rematerialise each query block in the backward pass, so
     # its key loop's carries are stored one query block at a time (10.4 GiB ->
     # 0.1 GiB per global ViT-L layer at 1932x1330) for one more attention
-    # forward per step. Same outputs and gradients (nbs_jax.attention).
+    # forward per step. Same outputs and gradients (nbs_jax.ops.attention).
     c.model.attention_remat_queries = False
     c.model.dtype = "float32"  # compute dtype; params stay float32
     c.model.remat = False  # rematerialise each transformer block
-    # What remat keeps for the backward pass (nbs_jax.vit.REMAT_POLICIES):
+    # What remat keeps for the backward pass (nbs_jax.model.vit.REMAT_POLICIES):
     # "nothing_saveable" (least memory), "dots_saveable" (every matmul output)
     # or "dots_with_no_batch_dims_saveable" (projections and MLP, not attention).
     c.model.remat_policy = "nothing_saveable"
-    # Run the layers as one nn.scan over single blocks (nbs_jax.layer_stack):
+    # Run the layers as one nn.scan over single blocks (nbs_jax.model.scan):
     # XLA compiles one block instead of 24, and keeps remat's barriers on
     # XLA:CPU. Stacked params get a leading 'layers' axis; checkpoints and
     # init_from convert between the two layouts.
     c.model.scan_layers = False
-    # Options for training from scratch (nbs_jax.vit.AttentionOptions); all off
+    # Options for training from scratch (nbs_jax.model.vit.AttentionOptions); all off
     # in the paper's configs, which start from DINOv2.
     c.model.qk_norm = False  # LayerNorm with a learnable gain on q and k
     c.model.rope = False  # 2D axial RoPE on patch tokens' q and k
@@ -83,7 +83,8 @@ def base_config() -> ConfigDict:
     # Diagnostic baseline, not NBS: both views on channels into one patch embedding.
     c.model.early_fusion = False
     c.model.init = ConfigDict()
-    c.model.init.pos_embed = "normal"  # "normal" (DINOv2) | "sincos" (nbs_jax.vit.sincos_grid)
+    # "normal" (DINOv2) | "sincos" (nbs_jax.model.from_scratch.sincos_grid)
+    c.model.init.pos_embed = "normal"
     c.model.init.pos_embed_std = 0.02  # DINOv2's; ~1 makes positions visible from scratch
     c.model.init.view_embed_std = 0.02
     c.model.init.mimetic_qk = 0.0  # alpha: sum_h W_q^h W_k^hT = alpha I at init (0 = off)
@@ -103,12 +104,12 @@ def base_config() -> ConfigDict:
     c.model.decoder.output = "positive"
     c.model.decoder.negative_range = 0.25  # a; read only by "signed"
     # Above this many output pixels (2048^2; 1932x1330 is 2.6 M) the DPT's
-    # full-resolution tail runs in strips of tile_rows rows (nbs_jax.dpt), which
+    # full-resolution tail runs in strips of tile_rows rows (nbs_jax.model.dpt), which
     # keeps 4K inference's peak down; 0 = never. Outputs agree to float rounding.
     c.model.decoder.tile_pixels = 4_194_304
     c.model.decoder.tile_rows = 128
     # Rematerialise the DPT's fusion blocks and untiled head, or each strip of
-    # the tiled tail, in the backward pass (nbs_jax.dpt): same parameters,
+    # the tiled tail, in the backward pass (nbs_jax.model.dpt): same parameters,
     # outputs and gradients. Measured on XLA:CPU (README): the strips' remat
     # holds (4K, 16 sequence shards: 38.2 -> 27.2 GiB); untiled it saves
     # nothing there (1932x1330: 21.8 -> 23.1 GiB), not measured on GPU/TPU.
@@ -167,7 +168,7 @@ def base_config() -> ConfigDict:
     c.mesh = ConfigDict()
     # Devices per slice along (data, fsdp, sequence, tensor); one may be -1 (the rest).
     # `sequence` > 1 shards the encoder's tokens (sequence parallelism,
-    # nbs_jax.sequence_parallel); the batch is split over data and fsdp only.
+    # nbs_jax.model.sequence_parallel); the batch is split over data and fsdp only.
     c.mesh.data = -1
     c.mesh.fsdp = 1
     c.mesh.sequence = 1
@@ -200,7 +201,7 @@ def base_config() -> ConfigDict:
     c.checkpoint.keep = 3  # keep the last N saves
     c.checkpoint.async_save = True
 
-    # Read by nbs_jax.train.loop: periodic held-out evaluation (nbs_jax.metrics).
+    # Read by nbs_jax.train.loop: periodic held-out evaluation (nbs_jax.eval.metrics).
     c.eval = ConfigDict()
     c.eval.every = 5000  # steps; 0 = never
     # A source spec for nbs_jax.data.open_source (resized to `resolution`), or

@@ -13,8 +13,8 @@ import jax
 import jax.numpy as jnp
 
 from nbs_jax.config import ConfigDict
-from nbs_jax.model import abstract_params, build_model, count_params, vit_size
-from nbs_jax.vit import global_layers
+from nbs_jax.model.nbs import abstract_params, build_model, count_params, vit_size
+from nbs_jax.model.vit import global_layers
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """`nbs demo`: train a tiny NBS on CPU, then score it against two baselines.
 
     budget -> plan (steps) -> nbs_jax.train.loop.train -> checkpoint
-           -> nbs_jax.evaluate on held-out procedural pairs, three rows:
+           -> nbs_jax.eval.runner on held-out procedural pairs, three rows:
               model     Predictor.from_checkpoint(workdir)
               constant  the mean training disparity everywhere
               sgbm      OpenCV StereoSGBM, fixed parameters (`SGBMParams`)
@@ -263,10 +263,10 @@ def _summary(result: Mapping[str, Any]) -> dict[str, Any]:
 def evaluate_rows(
     config: ConfigDict, workdir: Path, *, progress: bool = True
 ) -> tuple[dict[str, Any], dict[str, Callable[[Mapping[str, Any]], np.ndarray]]]:
-    """The three rows over the held-out set (each one `nbs_jax.evaluate` run,
+    """The three rows over the held-out set (each one `nbs_jax.eval.runner` run,
     per-scene records in `<workdir>/eval/<row>.jsonl`); also returns the
     predictors, for the figures."""
-    from nbs_jax.evaluate import evaluate
+    from nbs_jax.eval.runner import evaluate
     from nbs_jax.inference import Predictor
 
     source, disparity_range = eval_source(config)

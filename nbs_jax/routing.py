@@ -31,8 +31,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from nbs_jax import layer_stack
 from nbs_jax.losses import valid_mask
+from nbs_jax.model import scan
 
 
 def token_disparity(
@@ -134,10 +134,10 @@ def captured_qk(
     a leading scan axis, and a unit whose scope varies over the scan sows in
     every layer: those are split into their layers and the local ones dropped."""
     blocks = intermediates["encoder"]
-    keep = {layer_stack.block_name(i) for i in global_layers}
+    keep = {scan.block_name(i) for i in global_layers}
     found = {}
     for name, node in blocks.items():
-        span = layer_stack.segment_span(name)
+        span = scan.segment_span(name)
         units = node.items() if span else [(None, node)]
         for unit, sown in units:
             if "attn" not in sown or "qk" not in sown["attn"]:
@@ -150,7 +150,7 @@ def captured_qk(
             period = (span[1] - span[0] + 1) // repeats
             j = int(unit.removeprefix("unit_"))
             for r in range(repeats):
-                found[layer_stack.block_name(span[0] + r * period + j)] = (q[r], k[r])
+                found[scan.block_name(span[0] + r * period + j)] = (q[r], k[r])
     return {name: qk for name, qk in sorted(found.items()) if name in keep}
 
 

@@ -7,7 +7,8 @@ import pytest
 from helpers import qkv
 
 from nbs_jax import kernels
-from nbs_jax.attention import (
+from nbs_jax.errors import ConfigError
+from nbs_jax.ops.attention import (
     IMPLEMENTATIONS,
     auto_attention,
     blocked_attention,
@@ -17,7 +18,6 @@ from nbs_jax.attention import (
     rows_attention,
     xla_attention,
 )
-from nbs_jax.errors import ConfigError
 
 # Every implementation that must equal "xla" (cudnn needs a GPU and fp16/bf16).
 EXACT = {

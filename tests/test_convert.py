@@ -38,7 +38,7 @@ from nbs_jax.convert.reference import (  # noqa: E402
     use_antialiased_pos_interpolation,
 )
 from nbs_jax.errors import CheckpointError  # noqa: E402
-from nbs_jax.pos_embed import upsample_grid  # noqa: E402
+from nbs_jax.model.pos_embed import upsample_grid  # noqa: E402
 
 SIZES = [(518, 518), (140, 700)]
 TOL = 1e-4
@@ -420,8 +420,8 @@ def test_encoder_checkpoint_roundtrip(hf_reg, tmp_path):
 def test_scanned_config_gets_stacked_layers(hf_reg, tmp_path):
     """For `model.scan_layers` the converter stacks the layers; they run the same,
     and the checkpoint loads into either layout."""
-    from nbs_jax.layer_stack import layout_of, stack_layers
     from nbs_jax.model import build_encoder
+    from nbs_jax.model.scan import layout_of, stack_layers
 
     reference, path, unrolled = hf_reg
     config = hf_config("model.scan_layers=true")

@@ -7,12 +7,13 @@ import jax
 import numpy as np
 import pytest
 
-from nbs_jax import evaluate, metrics
 from nbs_jax.cli import main
 from nbs_jax.commands import eval as eval_command
 from nbs_jax.data import io
 from nbs_jax.data.sample import make_sample
 from nbs_jax.errors import DataError, InputError
+from nbs_jax.eval import metrics
+from nbs_jax.eval import runner as evaluate
 
 INF = np.inf
 
@@ -426,7 +427,7 @@ def test_checkpoint_mode_end_to_end(tmp_path, monkeypatch):
 
 
 def test_signed_scoring_counts_negative_ground_truth():
-    from nbs_jax.evaluate import score_sample
+    from nbs_jax.eval.runner import score_sample
 
     gt = np.array([[-2.0, 3.0], [-1.0, 4.0]], np.float32)
     sample = {"disparity": gt, "valid": np.ones_like(gt, bool), "meta": {"scene": "s"}}

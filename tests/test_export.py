@@ -14,9 +14,9 @@ from helpers import EXPORT_NATIVE, random_params
 
 from nbs_jax.cli import main
 from nbs_jax.errors import ConfigError
-from nbs_jax.inference import exported as loader
-from nbs_jax.inference.export import export_forward
+from nbs_jax.inference import bundle_runner as loader
 from nbs_jax.inference.predictor import model_forward
+from nbs_jax.inference.stablehlo_export import export_forward
 
 NATIVE = EXPORT_NATIVE
 

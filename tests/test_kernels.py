@@ -13,16 +13,17 @@ import numpy as np
 import pytest
 from helpers import qkv
 
-from nbs_jax import attention, kernels
-from nbs_jax.attention import (
+from nbs_jax import kernels
+from nbs_jax.errors import ConfigError
+from nbs_jax.kernels import build
+from nbs_jax.ops import attention
+from nbs_jax.ops.attention import (
     auto_attention,
     fused_cpu_attention,
     get_attention,
     rows_attention,
     xla_attention,
 )
-from nbs_jax.errors import ConfigError
-from nbs_jax.kernels import build
 
 GENERIC_TARGET = "nbs_attention_f32_generic_test"
 
@@ -160,7 +161,7 @@ def test_export_is_pure_jax_and_refuses_fused_cpu(kernel):
     from helpers import EXPORT_NATIVE, EXPORT_TINY, random_params
 
     from nbs_jax.config import load_config
-    from nbs_jax.inference.export import export_forward
+    from nbs_jax.inference.stablehlo_export import export_forward
 
     config = load_config("nbs_tiny", EXPORT_TINY)
     with pytest.raises(ConfigError, match="fused_cpu"):
@@ -189,7 +190,7 @@ def no_library(monkeypatch, tmp_path):
 
 def test_fallback_without_library_equals_xla(no_library, caplog):
     q, k, v = qkv(2, 37, 53, 3, 64, seed=8)
-    with caplog.at_level(logging.WARNING, logger="nbs_jax.attention"):
+    with caplog.at_level(logging.WARNING, logger="nbs_jax.ops.attention"):
         got = jax.jit(fused_cpu_attention)(q, k, v)
         jax.jit(get_attention("fused_cpu", block_size=16))(q, k, v)
     warnings = [r for r in caplog.records if "fused_cpu" in r.getMessage()]

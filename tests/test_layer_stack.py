@@ -1,4 +1,4 @@
-"""Scanned layers (nbs_jax.layer_stack, `model.scan_layers`): where the segments
+"""Scanned layers (nbs_jax.model.scan, `model.scan_layers`): where the segments
 go, converting trees between the layouts, and that the scanned encoder is
 the same network as the unrolled one (outputs, gradients, Muon, captured q/k)."""
 
@@ -15,7 +15,8 @@ from jax.sharding import PartitionSpec as P
 from nbs_jax import routing
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError
-from nbs_jax.layer_stack import (
+from nbs_jax.model import abstract_params, build_model
+from nbs_jax.model.scan import (
     Segment,
     layout_of,
     relayout,
@@ -23,9 +24,8 @@ from nbs_jax.layer_stack import (
     stack_layers,
     unstack_layers,
 )
-from nbs_jax.model import abstract_params, build_model
+from nbs_jax.model.vit import REMAT_POLICIES, global_layers
 from nbs_jax.optim import matrix_specs, scale_by_muon
-from nbs_jax.vit import REMAT_POLICIES, global_layers
 
 # Depth 8 with global layers 3, 5, 7 and the decoder at 1, 2, 3, 7: one scan
 # whose block is local in some steps and global in others, with taps inside.

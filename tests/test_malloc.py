@@ -51,7 +51,7 @@ import json, resource
 from nbs_jax import _malloc
 _malloc.tune_malloc()
 import jax
-from nbs_jax.attention import xla_attention
+from nbs_jax.ops.attention import xla_attention
 q = jax.random.normal(jax.random.key(0), (1, 2048, 4, 64))
 f = jax.jit(xla_attention)
 for _ in range(2):

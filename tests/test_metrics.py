@@ -6,8 +6,8 @@ import jax
 import numpy as np
 import pytest
 
-from nbs_jax import metrics
 from nbs_jax.errors import ConfigError, InputError
+from nbs_jax.eval import metrics
 
 INF, NAN = np.inf, np.nan
 

@@ -7,7 +7,7 @@ import pytest
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError, InputError
 from nbs_jax.model import abstract_params, build_model, count_params, init_params
-from nbs_jax.vit import default_decoder_layers, global_layers
+from nbs_jax.model.vit import default_decoder_layers, global_layers
 
 
 def tiny_config(*overrides):

@@ -20,7 +20,7 @@ from nbs_jax.cli import main  # noqa: E402
 from nbs_jax.errors import InputError  # noqa: E402
 from nbs_jax.inference import onnx_export  # noqa: E402
 from nbs_jax.inference.predictor import model_forward  # noqa: E402
-from nbs_jax.pos_embed import fixed_grids, resample_grid  # noqa: E402
+from nbs_jax.model.pos_embed import fixed_grids, resample_grid  # noqa: E402
 
 NATIVE = EXPORT_NATIVE
 

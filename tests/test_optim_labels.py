@@ -11,9 +11,8 @@ import flax.linen as nn
 import jax
 import pytest
 
-from nbs_jax import layer_stack
 from nbs_jax.config import base_config
-from nbs_jax.model import abstract_params
+from nbs_jax.model import abstract_params, scan
 from nbs_jax.optim import MatrixSpec, decay_mask, matrix_specs, param_labels
 from nbs_jax.optim.labels import matrix_spec, path_str
 
@@ -157,7 +156,7 @@ def test_scanned_vit_l_gets_the_labels_of_its_unrolled_layers():
     config.resolution = (28, 28)
     config.model.scan_layers = True
     scanned = nn.unbox(abstract_params(config))
-    segments = layer_stack.layout_of(scanned)
+    segments = scan.layout_of(scanned)
     assert [s.name for s in segments] == ["blocks_00_23"]
     labels, specs = _flat(param_labels(scanned)), _flat(matrix_specs(scanned))
     want, want_specs = expected_labels(False), _flat(matrix_specs(vit_l_params()))

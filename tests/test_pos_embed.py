@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nbs_jax.pos_embed import resample_grid, upsample_grid
+from nbs_jax.model.pos_embed import resample_grid, upsample_grid
 
 REFERENCE = Path(__file__).parent / "data" / "resample_grid_torch.npz"
 

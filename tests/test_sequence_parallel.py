@@ -1,4 +1,4 @@
-"""Sequence parallelism (nbs_jax.sequence_parallel) on 8 simulated CPU devices.
+"""Sequence parallelism (nbs_jax.model.sequence_parallel) on 8 simulated CPU devices.
 
 The tiny model at 28x42 has 1 + 4 + 2*3 = 11 tokens per view, an odd count
 that 2 and 4 shards pad to 12; its layers 1 and 3 are global (22 joint
@@ -15,11 +15,10 @@ import numpy as np
 import pytest
 from helpers import TINY_MODEL, random_batch, random_params
 
-from nbs_jax import sequence_parallel
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError
-from nbs_jax.layer_stack import stack_layers, unstack_layers
-from nbs_jax.model import abstract_params, build_model
+from nbs_jax.model import abstract_params, build_model, sequence_parallel
+from nbs_jax.model.scan import stack_layers, unstack_layers
 from nbs_jax.train import mesh as mesh_lib
 from nbs_jax.train import partitioning
 from nbs_jax.train.state import param_logical_axes

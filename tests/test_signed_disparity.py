@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from helpers import TINY_MODEL, random_params
 
-from nbs_jax import metrics
 from nbs_jax.checkpoint import save_checkpoint
 from nbs_jax.cli import main
 from nbs_jax.config import load_config
 from nbs_jax.data import io
 from nbs_jax.data.synthetic import SyntheticStereo
 from nbs_jax.errors import ConfigError
+from nbs_jax.eval import metrics
 from nbs_jax.inference.predictor import Predictor
 from nbs_jax.losses import l1_loss, total_loss
 from nbs_jax.model import build_model, count_params, init_params, is_signed

@@ -12,13 +12,13 @@ from nbs_jax.checkpoint import load_checkpoint, save_checkpoint
 from nbs_jax.config import load_config
 from nbs_jax.data.pipeline import build_train_iterator
 from nbs_jax.errors import CheckpointError, ConfigError
-from nbs_jax.layer_stack import layout_of, stack_layers, unstack_layers
 from nbs_jax.model import build_model
+from nbs_jax.model.pos_embed import upsample_grid
+from nbs_jax.model.scan import layout_of, stack_layers, unstack_layers
 from nbs_jax.optim import build_optimizer
-from nbs_jax.pos_embed import upsample_grid
 from nbs_jax.train import init_from, partitioning
 from nbs_jax.train import mesh as mesh_lib
-from nbs_jax.train.checkpointing import TrainCheckpointer
+from nbs_jax.train.checkpointer import TrainCheckpointer
 from nbs_jax.train.state import (
     TrainState,
     abstract_params,

@@ -16,8 +16,8 @@ from jax.sharding import PartitionSpec as P
 
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError
-from nbs_jax.layer_stack import stack_layers, unstack_layers
 from nbs_jax.model import build_model
+from nbs_jax.model.scan import stack_layers, unstack_layers
 from nbs_jax.optim import build_optimizer
 from nbs_jax.train import mesh as mesh_lib
 from nbs_jax.train import partitioning

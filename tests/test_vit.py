@@ -1,4 +1,4 @@
-"""The encoder's from-scratch options (nbs_jax.vit.AttentionOptions): each changes
+"""The encoder's from-scratch options (nbs_jax.model.vit.AttentionOptions): each changes
 what it claims, and the defaults leave the paper's model exactly as it was."""
 
 import flax.linen as nn
@@ -8,17 +8,17 @@ import numpy as np
 import pytest
 from helpers import random_params
 
-from nbs_jax.attention import xla_attention
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError
 from nbs_jax.model import abstract_params, build_model, count_params, init_params
-from nbs_jax.vit import (
+from nbs_jax.model.vit import (
     Attention,
     AttentionOptions,
     apply_rope,
     relative_value_attention,
     rope_tables,
 )
+from nbs_jax.ops.attention import xla_attention
 
 BASE = ["model.size=test", "resolution=(56, 84)", "model.layerscale_init=1.0"]
 

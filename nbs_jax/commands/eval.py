@@ -8,7 +8,7 @@ With --checkpoint each pair is resized (or padded) to the model's resolution,
 and the disparity is mapped back to the original size (scaled by W_orig /
 W_model) before it is compared with the original ground truth. With
 --predictions the files are matched to scenes by name (see
-`nbs_jax.evaluate.PredictionFolder`). --lr-check adds the left-right
+`nbs_jax.eval.runner.PredictionFolder`). --lr-check adds the left-right
 consistency confidence (`nbs_jax.inference.confidence`) and scores it by its
 sparsification AUC, beside the oracle's and a random ranking's. --out also
 writes FILE.jsonl, one record per scene as it is scored; --resume continues
@@ -128,7 +128,7 @@ def _checkpoint_predictor(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from nbs_jax import evaluate as runner
+    from nbs_jax.eval import runner
 
     if args.resume and not args.out:
         raise InputError("--resume needs --out (it continues from the --out file's .jsonl)")

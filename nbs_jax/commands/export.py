@@ -4,7 +4,7 @@
     nbs export --checkpoint DIR --format onnx [--dtype fp16] [--verify] -o model.onnx
 
 The StableHLO bundle runs without the training code through the one-file
-loader `nbs_jax/inference/exported.py` (jax and numpy only):
+loader `nbs_jax/inference/bundle_runner.py` (jax and numpy only):
 
     ExportedStereo("model.jax")(left, right)  # float (N, H, W, 3) in [0, 1] -> disparity
 
@@ -126,7 +126,7 @@ def _run_onnx(
 def _run_stablehlo(
     args: argparse.Namespace, config: ConfigDict, params: Any
 ) -> tuple[list[Path], str | None]:
-    from nbs_jax.inference.export import verify_bundle, write_export
+    from nbs_jax.inference.stablehlo_export import verify_bundle, write_export
 
     platforms = tuple(p.strip() for p in (args.platforms or DEFAULT_PLATFORMS).split(","))
     platforms = tuple(p for p in platforms if p)

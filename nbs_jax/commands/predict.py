@@ -44,9 +44,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 from tqdm import tqdm
 
-from nbs_jax.attention import IMPLEMENTATIONS
 from nbs_jax.config import parse_resolution
 from nbs_jax.errors import InputError
+from nbs_jax.ops.attention import IMPLEMENTATIONS
 
 if TYPE_CHECKING:  # the command imports jax only when it runs
     from nbs_jax.inference.confidence import LRCheck

@@ -35,7 +35,7 @@ into `cls_token` (as timm does) and the registers carry none: the same tokens.
 
 The S x S source grid (37 x 37 for DINOv2's 518 px pretraining) is resampled
 once to the config's `model.pos_grid` (148 in the paper) with antialiased
-bicubic interpolation (`nbs_jax.pos_embed.upsample_grid`); the encoder then
+bicubic interpolation (`nbs_jax.model.pos_embed.upsample_grid`); the encoder then
 resamples that grid to the token grid in every forward pass, as DINOv2 does.
 
 `mask_token` is DINOv2's iBOT masked-image-modelling token: it replaces masked
@@ -84,9 +84,9 @@ from nbs_jax.checkpoint import (
 )
 from nbs_jax.config import ConfigDict
 from nbs_jax.errors import CheckpointError
-from nbs_jax.layer_stack import layout_of, relayout, stack_layers, unstack_layers
 from nbs_jax.model import build_encoder
-from nbs_jax.pos_embed import upsample_grid
+from nbs_jax.model.pos_embed import upsample_grid
+from nbs_jax.model.scan import layout_of, relayout, stack_layers, unstack_layers
 
 FORMATS = ("official", "timm", "hf", "hf_v5")
 

@@ -42,9 +42,9 @@ from nbs_jax.convert.dinov2 import (
     run_dinov2,
 )
 from nbs_jax.errors import InputError
-from nbs_jax.model import vit_size
-from nbs_jax.pos_embed import upsample_grid
-from nbs_jax.vit import IMAGENET_MEAN, IMAGENET_STD
+from nbs_jax.model.nbs import vit_size
+from nbs_jax.model.pos_embed import upsample_grid
+from nbs_jax.model.vit import IMAGENET_MEAN, IMAGENET_STD
 
 _TORCHVISION_SHIM = None
 

@@ -1,7 +1,7 @@
 """Inference: the batched `Predictor`, depth and point clouds, and `jax.export` bundles.
 
 `Predictor` and `Prediction` load lazily, so that importing the standalone
-loader `nbs_jax.inference.exported` pulls in neither the model nor the data code.
+loader `nbs_jax.inference.bundle_runner` pulls in neither the model nor the data code.
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ import numpy as np
 import plyfile
 
 from nbs_jax.errors import InputError
-from nbs_jax.metrics import disparity_to_depth
+from nbs_jax.eval.metrics import disparity_to_depth
 
 __all__ = [
     "disparity_to_depth",

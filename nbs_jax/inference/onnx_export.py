@@ -17,7 +17,7 @@ What the conversion needs from the model:
   with antialiased bicubic interpolation in every forward pass; jax2onnx has no
   lowering for antialiased resizes. An export serves one resolution, so the
   resampled grid is a constant: it is computed once here, in JAX, and the graph
-  holds the result (`nbs_jax.pos_embed.fixed_grids`).
+  holds the result (`nbs_jax.model.pos_embed.fixed_grids`).
 - the products. Every dot_general and einsum is rewritten, on the jaxpr, into
   a (batched) matrix product (`with_matmuls`), which jax2onnx maps to MatMul.
   Left alone, the projections ('...d,dhk->...hk') and the patch embedding
@@ -53,7 +53,7 @@ from jax.extend import core as jex_core
 from nbs_jax.config import ConfigDict, config_to_dict, model_only_config, parse_resolution
 from nbs_jax.errors import ConfigError, InputError
 from nbs_jax.inference.predictor import check_resolution, model_forward
-from nbs_jax.pos_embed import fixed_grids, resample_grid
+from nbs_jax.model.pos_embed import fixed_grids, resample_grid
 
 FORMAT = "nbs-onnx/1"
 DTYPES = {"fp32": jnp.float32, "float32": jnp.float32, "fp16": jnp.float16, "float16": jnp.float16}

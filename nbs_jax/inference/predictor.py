@@ -34,12 +34,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nbs_jax.attention import REQUIRED_BACKEND
 from nbs_jax.config import ConfigDict, parse_resolution
 from nbs_jax.data import io, sizing
 from nbs_jax.errors import ConfigError, InputError
+from nbs_jax.eval.metrics import disparity_to_depth
 from nbs_jax.inference.confidence import LRCheck, lr_consistency, mirrored_pass
-from nbs_jax.metrics import disparity_to_depth
+from nbs_jax.ops.attention import REQUIRED_BACKEND
 
 ApplyFn = Callable[[Any, jax.Array, jax.Array], jax.Array]
 ImageLike = np.ndarray | str | Path
@@ -52,7 +52,7 @@ INPUT = "input"  # resolution: each pair at its own size, padded to whole patche
 # (16k: (heads, N, N) fp32 scores of 16 GiB for ViT-L).
 XLA_MAX_TOKENS = 16384
 # Output pixels above which the DPT's full-resolution tail runs in row strips
-# when inferring on CPU (see nbs_jax.dpt): at 966x546 the untiled tail's maps
+# when inferring on CPU (see nbs_jax.model.dpt): at 966x546 the untiled tail's maps
 # (257 MiB for the 128-channel one) raised NBS-L's fp32 forward peak RSS from
 # 2.26 to 2.56 GB, and strips cost ~4 % of the decoder's time, 0.3 % of the
 # forward's (benchmarks/model_cost.py --memory-only --set model.decoder.tile_pixels=...).
@@ -130,7 +130,7 @@ def model_forward(
 ) -> ApplyFn:
     """`(params, left, right) -> disparity` for float (B, H, W, 3) images in [0, 1],
     with the compute dtype and attention kernel overridden for inference."""
-    from nbs_jax.model import build_model, parse_dtype
+    from nbs_jax.model.nbs import build_model, parse_dtype
 
     overrides: dict[str, Any] = {}
     if dtype is not None:
@@ -303,7 +303,7 @@ class Predictor:
 
         `resolution` defaults to the config's native one ("input": each pair's
         own, padded to whole patches); `dtype` ("fp32", "bf16", "fp16") and
-        `attention` (`nbs_jax.attention.IMPLEMENTATIONS`) to the config's,
+        `attention` (`nbs_jax.ops.attention.IMPLEMENTATIONS`) to the config's,
         except that a config's "xla" becomes a memory-linear attention past
         XLA_MAX_TOKENS joint tokens (`inference_attention`).
         A given `config` must match the checkpoint's parameters. `lr_check`

@@ -1,7 +1,7 @@
 """Optional compiled kernels for XLA:CPU, called through the XLA FFI.
 
 One so far: fused exact attention (attention_cpu.cc), used by the "fused_cpu"
-and, on CPU, the "auto" attention of nbs_jax.attention. It is built on demand,
+and, on CPU, the "auto" attention of nbs_jax.ops.attention. It is built on demand,
 never at import:
 
     python -m nbs_jax.kernels.build     # g++ -O3 -march=native, see nbs_jax/kernels/build.py
@@ -17,7 +17,7 @@ A program lowered with the kernel holds an XLA custom call to the target
 `TARGET`; a process that deserializes and runs it must have registered it
 too (import nbs_jax.kernels and call `load()`). `jax.export` refuses such
 custom calls by default, and `nbs export` lowers with `disabled()`, so its
-bundles hold pure JAX (see nbs_jax.inference.export).
+bundles hold pure JAX (see nbs_jax.inference.stablehlo_export).
 """
 
 from __future__ import annotations
@@ -176,7 +176,7 @@ def attention(q, k, v, *, block_q: int = 0, max_threads: int = 0, target: str = 
     head_dim**-0.5; every leading axis is a batch axis (so vmap folds into it).
     `block_q`: query rows per tile (0: the kernel's default); `max_threads`:
     at most this many of XLA's intra-op threads (0: all). No gradient: see
-    nbs_jax.attention.fused_cpu_attention. The target must be loaded."""
+    nbs_jax.ops.attention.fused_cpu_attention. The target must be loaded."""
     import jax
 
     call = jax.ffi.ffi_call(

@@ -9,7 +9,7 @@ else nbs_jax/kernels/_lib/ (git-ignored). It is compiled with -march=native,
 so it runs on CPUs with this one's instruction sets only; `--generic` builds the
 plain-loop kernels for any x86-64 (or other) CPU. Nothing builds at import
 time: without a library "fused_cpu" falls back to "rows" and "auto" uses
-"rows" (nbs_jax.attention). The build needs a C++17 compiler ($CXX, else g++,
+"rows" (nbs_jax.ops.attention). The build needs a C++17 compiler ($CXX, else g++,
 else c++) and jaxlib's FFI headers (`jax.ffi.include_dir()`); it embeds a hash
 of the source and, for -march=native, a fingerprint of this CPU's feature
 flags; the loader refuses a library built from another version of the source,

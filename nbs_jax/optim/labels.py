@@ -28,7 +28,7 @@ MUON = "muon"
 ADAMW = "adamw"
 
 # `block_NN` for an unrolled layer, `blocks_SS_EE/unit_J` for position J of
-# an nn.scan segment (nbs_jax.layer_stack), whose leaves carry a leading
+# an nn.scan segment (nbs_jax.model.scan), whose leaves carry a leading
 # `layers` axis: a batch axis that Newton-Schulz maps over, so every layer is
 # orthogonalised on its own.
 _BLOCK = r"encoder/(?:block_\d+|blocks_\d+_\d+/unit_\d+)"

@@ -1,13 +1,12 @@
 """Sharded training: from one CPU to many hosts, on JAX's own distributed runtime.
 
-    mesh.py          the (data, fsdp, tensor) device mesh, hybrid ICI/DCN across slices
+    mesh.py          the (data, fsdp, sequence, tensor) device mesh, hybrid ICI/DCN across slices
     partitioning.py  logical-axis rules (dp, fsdp, tp, fsdp_tp) -> shardings
     state.py         TrainState, born sharded (eval_shape -> shardings -> jit init)
     step.py          the jitted train step (accumulation, mixed precision) and eval step
     loop.py          `train(config, workdir)`: logging, eval, checkpoints, resume, SIGTERM
-    checkpointing.py the orbax CheckpointManager of a run (params, opt_state, data, config)
+    checkpointer.py  the orbax CheckpointManager of a run (params, opt_state, data, config)
     init_from.py     starting from another checkpoint (moving between stages)
-    evaluation.py    periodic held-out evaluation
     writers.py       stdout/tqdm, metrics.jsonl, TensorBoard
     preemption.py    SIGTERM / Ctrl-C handling (JAX's preemption sync across hosts)
     distributed.py   when and how to call `jax.distributed.initialize`

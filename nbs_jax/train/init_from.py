@@ -13,7 +13,7 @@ optimizer state always starts fresh (a new stage has a new schedule).
 The selected parameters are restored straight into the shardings of the new
 run (orbax partial restore), then merged into the fresh parameters inside the
 jitted init: no host holds the whole model. Resampling is the antialiased
-bicubic of `nbs_jax.pos_embed` (`resample_grid`, which `upsample_grid` wraps),
+bicubic of `nbs_jax.model.pos_embed` (`resample_grid`, which `upsample_grid` wraps),
 done on the device arrays. A checkpoint of the other layer layout (scanned
 or unrolled, `model.scan_layers`) is matched and restored in its own layout,
 and its layers are stacked or unstacked in that same jitted init.
@@ -34,8 +34,8 @@ from jax.sharding import NamedSharding
 from nbs_jax.checkpoint import find_checkpoint, saved_tree
 from nbs_jax.config import ConfigDict
 from nbs_jax.errors import CheckpointError, ConfigError
-from nbs_jax.layer_stack import Layout, LayoutError, layout_of, relayout
-from nbs_jax.pos_embed import resample_grid
+from nbs_jax.model.pos_embed import resample_grid
+from nbs_jax.model.scan import Layout, LayoutError, layout_of, relayout
 
 POS_EMBED = "encoder/pos_embed"
 POS_EMBED_MODES = ("resample", "exact")
@@ -49,7 +49,7 @@ class InitSource:
     step: int
     loaded: dict[str, jax.Array]  # flat: 'encoder/block_00/attn/query/kernel' -> array
     resampled: tuple[str, ...]  # paths whose grid is resampled in `merge`
-    # (checkpoint's, model's) layer layout, nbs_jax.layer_stack; `merge` converts.
+    # (checkpoint's, model's) layer layout, nbs_jax.model.scan; `merge` converts.
     layouts: tuple[Layout, Layout] = (None, None)
 
     def describe(self) -> str:

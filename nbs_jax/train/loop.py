@@ -28,13 +28,13 @@ import numpy as np
 from nbs_jax.config import ConfigDict, save_config
 from nbs_jax.data.pipeline import build_train_iterator, to_global_batch
 from nbs_jax.errors import NbsError
+from nbs_jax.eval.periodic import Evaluator
 from nbs_jax.model import build_model
 from nbs_jax.optim import build_optimizer
 from nbs_jax.train import init_from as init_from_lib
 from nbs_jax.train import mesh as mesh_lib
 from nbs_jax.train import partitioning
-from nbs_jax.train.checkpointing import TrainCheckpointer
-from nbs_jax.train.evaluation import Evaluator
+from nbs_jax.train.checkpointer import TrainCheckpointer
 from nbs_jax.train.preemption import PreemptionWatcher
 from nbs_jax.train.state import TrainState, abstract_params, create_train_state, state_shardings
 from nbs_jax.train.step import make_train_step

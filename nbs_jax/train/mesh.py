@@ -13,7 +13,7 @@ puts only the once-per-step gradient all-reduce of `data` on the slower DCN.
 Without slice indices (GPU), or with one slice for all (multi-process CPU, one
 multi-host TPU slice), the granules of a hybrid mesh are processes.
 
-`sequence` (default 1) splits the encoder's tokens (nbs_jax.sequence_parallel):
+`sequence` (default 1) splits the encoder's tokens (nbs_jax.model.sequence_parallel):
 its all-gathers of keys and values run in every attention layer, so it sits
 next to `tensor` on the fast inner axes. Configs written before it existed lack
 `mesh.sequence` and `mesh.dcn_sequence`; they read as 1.

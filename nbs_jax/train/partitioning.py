@@ -22,7 +22,7 @@ fsdp, keep 'embed' whole. Presets (`mesh.rules`):
 - "auto" (default): the preset that uses every mesh axis larger than 1.
 
 With `mesh.sequence > 1` every preset also maps the activations' token axis
-'length' to the sequence axis (sequence parallelism, nbs_jax.sequence_parallel);
+'length' to the sequence axis (sequence parallelism, nbs_jax.model.sequence_parallel);
 with `mesh.sequence == 1` the presets are unchanged. Explicit rules must then
 name it themselves, e.g. `("length", "sequence")`.
 
@@ -49,7 +49,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from nbs_jax.config import ConfigDict
 from nbs_jax.errors import ConfigError
-from nbs_jax.layer_stack import LAYERS_AXIS
+from nbs_jax.model.scan import LAYERS_AXIS
 from nbs_jax.train.mesh import MESH_AXES
 
 Rules = tuple[tuple[str, Any], ...]

@@ -23,12 +23,12 @@ import jax.numpy as jnp
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from nbs_jax import routing, sequence_parallel
+from nbs_jax import routing
 from nbs_jax.config import ConfigDict
 from nbs_jax.errors import ConfigError
+from nbs_jax.eval.metrics import batch_metrics_jax
 from nbs_jax.losses import total_loss, valid_mask
-from nbs_jax.metrics import batch_metrics_jax
-from nbs_jax.model import NBS
+from nbs_jax.model import NBS, sequence_parallel
 from nbs_jax.train import distributed, partitioning
 from nbs_jax.train.state import TrainState
 

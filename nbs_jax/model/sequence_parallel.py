@@ -32,7 +32,7 @@ that image's gathered keys), a global layer all queries of the shard against
 the gathered keys of both views, so no device holds the (V N)^2 joint scores:
 with "xla" a device's scores are (V N / S) x (V N), with "blocked" or "rows"
 a block of them. The per-device computation is the unchanged implementation
-of nbs_jax.attention.
+of nbs_jax.ops.attention.
 """
 
 from __future__ import annotations
@@ -42,8 +42,8 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import PartitionSpec
 
-from nbs_jax.attention import AttentionFn
 from nbs_jax.errors import ConfigError
+from nbs_jax.ops.attention import AttentionFn
 
 # The logical name of the token axis of the encoder's activations.
 TOKENS = "length"
@@ -126,7 +126,7 @@ def attention(
     padded length of a view and `tokens` its real length; returns the same
     shape and layout. `joint`: a global layer (all tokens of both views attend
     to each other), else a local one (each view to itself). `fn` is one of
-    nbs_jax.attention's implementations, run per device."""
+    nbs_jax.ops.attention's implementations, run per device."""
     spec = _spec(QKV_AXES, q.shape)
     seq_axes = spec[2]
     if seq_axes is None:  # a padded length always divides; this would be a bug

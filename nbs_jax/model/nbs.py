@@ -3,7 +3,7 @@
     disparity = W * sigmoid(DPT(encoder(left, right)[left tokens]))
 
 (with `model.decoder.output="signed"`, W * ((1 + a) sigmoid(.) - a), which
-reaches down to -a W; see nbs_jax.dpt).
+reaches down to -a W; see nbs_jax.model.dpt).
 
 There is no cost volume, no 3D convolution and no iterative refinement. A
 monocular run passes a zero right image; nothing is special-cased for it.
@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 
 from nbs_jax.config import ConfigDict
-from nbs_jax.dpt import DPT, OUTPUTS
 from nbs_jax.errors import ConfigError, InputError
-from nbs_jax.vit import (
+from nbs_jax.model.dpt import DPT, OUTPUTS
+from nbs_jax.model.vit import (
     VIT_SIZES,
     AttentionOptions,
     Encoder,

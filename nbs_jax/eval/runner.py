@@ -2,7 +2,7 @@
 
 `evaluate(source, predict_fn)` walks a random-access source (see
 `nbs_jax.data.sample`), asks `predict_fn(sample)` for a disparity map at the
-sample's original size, and scores it with `nbs_jax.metrics`. The predictor is
+sample's original size, and scores it with `nbs_jax.eval.metrics`. The predictor is
 a plain function so that the runner knows nothing about models: `nbs eval
 --checkpoint` wraps `nbs_jax.inference.Predictor`, `--predictions` wraps a
 `PredictionFolder` of files another method wrote. (It takes the whole sample,
@@ -32,9 +32,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from nbs_jax import metrics
 from nbs_jax.data import io
 from nbs_jax.errors import DataError, InputError, NbsError
+from nbs_jax.eval import metrics
 
 MODES = ("stereo", "mono")
 BLOCKS = ("all", "noc", "depth", "mono")
@@ -343,7 +343,7 @@ def evaluate(
       predict_fn: sample -> disparity (H, W) at the sample's original size.
       mode: "stereo", or "mono" (predictions made without the right view; adds
         the aligned-depth `mono` block instead of `depth`).
-      nonfinite: "error" or "drop" (see `nbs_jax.metrics`).
+      nonfinite: "error" or "drop" (see `nbs_jax.eval.metrics`).
       averaging: "per_image" or "pooled" for the headline blocks; by default
         the benchmark's own (`metrics.headline_averaging(dataset)`).
       dataset: dataset kind (e.g. "kitti2015"); default: the first sample's

@@ -1,11 +1,11 @@
-"""Periodic held-out evaluation during training, with `nbs_jax.metrics`.
+"""Periodic held-out evaluation during training, with `nbs_jax.eval.metrics`.
 
 The source is `nbs_jax.data.pipeline.build_eval_source` (by default procedural
 synthetic pairs at the training resolution, with seeds disjoint from
 training). Pairs of another size are resized to the native resolution
 (`nbs_jax.data.sizing`) and scored there, against ground truth resampled the
 same way. Every process loads its slice of each global batch; the per-image
-sums come back replicated and are aggregated with `nbs_jax.metrics.aggregate`
+sums come back replicated and are aggregated with `nbs_jax.eval.metrics.aggregate`
 (per-image means, the synthetic benchmark's headline convention).
 """
 
@@ -21,7 +21,7 @@ from nbs_jax.config import ConfigDict
 from nbs_jax.data import sizing
 from nbs_jax.data.pipeline import build_eval_source, to_global_batch
 from nbs_jax.errors import ConfigError
-from nbs_jax.metrics import aggregate, split_batch_sums
+from nbs_jax.eval.metrics import aggregate, split_batch_sums
 from nbs_jax.model import NBS
 from nbs_jax.train import partitioning
 from nbs_jax.train.step import make_eval_step

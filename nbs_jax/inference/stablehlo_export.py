@@ -5,7 +5,7 @@ requested platforms (by default CPU and CUDA, so a bundle written on a laptop
 runs on a GPU server). Weights are either folded in as constants (one
 self-contained file) or passed as arguments and stored next to it as .npz
 (small module; the same export serves any checkpoint of the architecture).
-`nbs_jax.inference.exported` reads the bundle back with only jax and numpy.
+`nbs_jax.inference.bundle_runner` reads the bundle back with only jax and numpy.
 
 The compiled CPU attention kernel (nbs_jax.kernels, "fused_cpu") is an XLA
 custom call that only a process which registered it can run, and that
@@ -30,7 +30,7 @@ from jax import export as jax_export
 from nbs_jax import kernels
 from nbs_jax.config import ConfigDict, config_to_dict, model_only_config, parse_resolution
 from nbs_jax.errors import ConfigError
-from nbs_jax.inference import exported as bundle
+from nbs_jax.inference import bundle_runner as bundle
 from nbs_jax.inference.predictor import check_resolution, model_forward
 
 WEIGHT_MODES = ("embedded", "separate")

@@ -14,7 +14,7 @@ every token of a view (cls and registers included) after the positional
 embedding. It is our choice: the paper does not say how views are told apart.
 
 `scan_layers` runs the layers as one `nn.scan` over single blocks
-(nbs_jax.layer_stack, which also converts parameters between the layouts):
+(nbs_jax.model.scan, which also converts parameters between the layouts):
 XLA compiles one block instead of 24, and on backends that drop remat's
 barriers in unrolled code (XLA:CPU) the scan keeps them. A scanned block's
 scope is a per-step flag (a `lax.cond` between the local and the global
@@ -24,7 +24,7 @@ written into a carried buffer. The network and its outputs are the same.
 Under mesh rules that shard the token axis ('length', `mesh.sequence > 1`),
 the tokens of each view are padded to a multiple of the shard count and split
 over devices in every layer, and attention runs on query shards against
-gathered keys (nbs_jax.sequence_parallel). Otherwise nothing changes.
+gathered keys (nbs_jax.model.sequence_parallel). Otherwise nothing changes.
 
 Options for models trained from scratch (all off by default, so the paper's
 configs stay DINOv2-faithful; see `AttentionOptions`): mimetic q/k/v/out
@@ -43,11 +43,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nbs_jax import sequence_parallel
-from nbs_jax.attention import get_attention
 from nbs_jax.errors import ConfigError, InputError
-from nbs_jax.layer_stack import LAYERS_AXIS, Segment, block_name, scan_segments, unit_name
-from nbs_jax.pos_embed import resample_grid
+from nbs_jax.model import sequence_parallel
+from nbs_jax.model.pos_embed import resample_grid
+from nbs_jax.model.scan import LAYERS_AXIS, Segment, block_name, scan_segments, unit_name
+from nbs_jax.ops.attention import get_attention
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -174,7 +174,7 @@ class AttentionOptions:
         the routing diagnostic. Adds no parameter.
       remat_queries: not a network option (outputs and gradients are the
         same): `model.attention_remat_queries`, "blocked" attention's
-        backward-pass memory (nbs_jax.attention.blocked_attention).
+        backward-pass memory (nbs_jax.ops.attention.blocked_attention).
     """
 
     mimetic_qk: float = 0.0
@@ -503,7 +503,7 @@ class Block(nn.Module):
     dtype: jnp.dtype = jnp.float32
     options: AttentionOptions = AttentionOptions()
     # Real tokens per view when x holds them padded and sharded over the
-    # sequence axis (nbs_jax.sequence_parallel); None: unsharded.
+    # sequence axis (nbs_jax.model.sequence_parallel); None: unsharded.
     seq_tokens: int | None = None
     # The policy that `block_class` rematerialises this block under (None: not
     # rematerialised), so a traced scope is recomputed only where it would be
@@ -605,7 +605,7 @@ class Encoder(nn.Module):
     the requested layers, each (B, V, N, D) with N = 1 + registers + h*w.
 
     With `scan_layers`, the layers run as one `nn.scan` over single blocks
-    (`nbs_jax.layer_stack.scan_segments`): local and global layers share the
+    (`nbs_jax.model.scan.scan_segments`): local and global layers share the
     compiled body, and any layer can be requested.
     """
 
@@ -698,7 +698,7 @@ class Encoder(nn.Module):
             rope = rope_tables((h, w), prefix.shape[0], head_dim, self.options.rope_base)
 
         # Sequence parallelism: pad each view's tokens to a multiple of the
-        # shards and split them (nbs_jax.sequence_parallel); `tokens` is None
+        # shards and split them (nbs_jax.model.sequence_parallel); `tokens` is None
         # when the token axis is not sharded, and then nothing changes.
         tokens, shards = None, sequence_parallel.token_shards()
         if shards > 1:
@@ -735,7 +735,7 @@ class Encoder(nn.Module):
         return [outputs[i] for i in layers]
 
     def segments(self) -> tuple[Segment, ...]:
-        """The scanned layout (`nbs_jax.layer_stack.scan_segments`)."""
+        """The scanned layout (`nbs_jax.model.scan.scan_segments`)."""
         return scan_segments(self.depth)
 
     def _scanned(

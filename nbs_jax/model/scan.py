@@ -17,7 +17,7 @@ depth, the schedule or the decoder's layers. The two things that used to
 force cuts are values in the scan instead: whether a layer is global is a
 per-step flag (a `lax.cond` between the two attention scopes, which share
 all parameters), and the layers the decoder reads are written into a carried
-buffer of taps (nbs_jax.vit._Unit). Cutting the ViT-L stack wherever the
+buffer of taps (nbs_jax.model.vit._Unit). Cutting the ViT-L stack wherever the
 schedule changed or a tap was read took five segments with three distinct
 bodies, and its train step compiled in 18.1 s against this layout's 9.2 s
 (benchmarks/compile_time.py).

@@ -3,7 +3,7 @@
 This file imports nothing from nbs_jax, so it can be copied next to a
 `model.jax` and used where the training code is not installed:
 
-    from exported import ExportedStereo
+    from bundle_runner import ExportedStereo
     model = ExportedStereo("model.jax")
     disparity = model(left, right)  # (N, H, W) float32 pixels
 

@@ -37,7 +37,7 @@ from nbs_jax.checkpoint import CHECKPOINT_SUBDIR, manager, saved_tree
 from nbs_jax.config import ConfigDict, config_to_dict
 from nbs_jax.data.pipeline import restore_args, save_args
 from nbs_jax.errors import CheckpointError, ConfigError
-from nbs_jax.layer_stack import LayoutError, layout_of, relayout
+from nbs_jax.model.scan import LayoutError, layout_of, relayout
 from nbs_jax.train import distributed
 from nbs_jax.train.state import TrainState, with_shardings
 

@@ -1,0 +1,1 @@
+"""Pure array functions the model calls: the attention implementations."""
