@@ -47,9 +47,9 @@ def report(name: str, totals: dict[float, np.ndarray], conf: dict[str, list]) ->
 
 def figure(path: str, sample: dict, result, check) -> None:
     """One row of 3x nearest-neighbour tiles with captions (see the module doc)."""
-    from nbs_jax.demo import error_map
     from nbs_jax.inference.confidence import lr_consistency
     from nbs_jax.inference.predictor import colorize
+    from nbs_jax.viz import error_map
 
     gray = lambda m: np.repeat((np.clip(m, 0, 1) * 255).round().astype(np.uint8)[..., None], 3, -1)
     oracle_conf, _ = lr_consistency(sample["disparity"], sample["disparity_right"], check)

@@ -45,6 +45,7 @@ import numpy as np
 from nbs_jax import demo, routing
 from nbs_jax.config import ConfigDict, apply_overrides, load_config
 from nbs_jax.data.synthetic import SyntheticStereo
+from nbs_jax.eval.baselines import SGBMParams, fill_background, sgbm_disparity
 from nbs_jax.model import build_model
 from nbs_jax.train.loop import train
 
@@ -230,8 +231,8 @@ def score(config: ConfigDict, params, samples: list[dict]) -> dict[str, float]:
         masses.append(float(mass) * len(chunk))
     constant = demo.mean_training_disparity(config, scenes=128)
     lo, hi = SyntheticStereo.from_spec(config.eval.data.split(":", 1)[1]).disparity_range
-    sgbm = demo.SGBMParams.for_range(lo, hi)
-    sgbm_epe = [epe(demo.fill_background(demo.sgbm_disparity(s["left"], s["right"], sgbm)), s)
+    sgbm = SGBMParams.for_range(lo, hi)
+    sgbm_epe = [epe(fill_background(sgbm_disparity(s["left"], s["right"], sgbm)), s)
                 for s in samples]  # fmt: skip
     return {
         "epe": float(np.mean(errors)),

@@ -4,8 +4,8 @@
            -> nbs_jax.eval.runner on held-out procedural pairs, three rows:
               model     Predictor.from_checkpoint(workdir)
               constant  the mean training disparity everywhere
-              sgbm      OpenCV StereoSGBM, fixed parameters (`SGBMParams`)
-           -> table, results.json, *_color.png, loss_curve.png
+              sgbm      OpenCV StereoSGBM, fixed parameters (nbs_jax.eval.baselines)
+           -> table, results.json, *_color.png, loss_curve.png (nbs_jax.viz)
 
 Nothing here trains, loads data, predicts or scores by itself: it plans the
 run, calls the code a TPU pod run uses (the grain pipeline over the synthetic
@@ -29,17 +29,17 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from nbs_jax.config import ConfigDict, config_to_dict, load_config, load_config_json
 from nbs_jax.errors import ConfigError
+from nbs_jax.eval.baselines import SGBMParams, fill_background, sgbm_disparity
+from nbs_jax.viz import write_loss_curve, write_pair_figures
 
 DEFAULT_CONFIG = "demo_cpu"
 ROWS = ("model", "constant", "sgbm")
 REGIONS = ("all", "noc")
 TABLE_METRICS = (("epe", "EPE"), ("bad1", "bad@1"), ("bad2", "bad@2"), ("bad4", "bad@4"))
-FIGURE_PAIRS = 4  # held-out pairs drawn as *_color.png
 MEAN_DISPARITY_SCENES = 256  # training scenes averaged for the constant baseline
 # Keys that change what is shown, not what is computed: a rerun may differ in them.
 PRESENTATION_KEYS = ("train.progress_bar ",)
@@ -114,99 +114,6 @@ def _differences(old: Mapping[str, Any], new: Mapping[str, Any], prefix: str = "
 
 
 # --------------------------------------------------------------------------- baselines
-
-
-@dataclasses.dataclass(frozen=True)
-class SGBMParams:
-    """OpenCV StereoSGBM settings (fixed; block size and the filters were picked
-    on training scenes, never on the held-out ones).
-
-    The disparity search covers the evaluation data's whole range:
-    [min_disparity, min_disparity + num_disparities) with num_disparities a
-    multiple of 16 (`for_range`). P1 and P2 are OpenCV's recommended
-    8 * 3 * block^2 and 32 * 3 * block^2 for 3-channel images. MODE_HH is the
-    full 8-path SGM (the better one; images are small).
-    """
-
-    min_disparity: int = 1
-    num_disparities: int = 32
-    block_size: int = 3
-    disp12_max_diff: int = 1
-    pre_filter_cap: int = 63
-    uniqueness_ratio: int = 10
-    speckle_window_size: int = 50
-    speckle_range: int = 2
-    mode: str = "HH"
-
-    MODES = {
-        "SGBM": cv2.STEREO_SGBM_MODE_SGBM,
-        "HH": cv2.STEREO_SGBM_MODE_HH,
-        "SGBM_3WAY": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
-        "HH4": cv2.STEREO_SGBM_MODE_HH4,
-    }
-
-    @classmethod
-    def for_range(cls, lo: float, hi: float, **kwargs: Any) -> SGBMParams:
-        low = max(0, math.floor(lo))
-        return cls(min_disparity=low, num_disparities=16 * math.ceil((hi - low + 1) / 16), **kwargs)
-
-    @property
-    def p1(self) -> int:
-        return 8 * 3 * self.block_size**2
-
-    @property
-    def p2(self) -> int:
-        return 32 * 3 * self.block_size**2
-
-    def as_dict(self) -> dict[str, Any]:
-        return {**dataclasses.asdict(self), "P1": self.p1, "P2": self.p2}
-
-    def matcher(self) -> cv2.StereoSGBM:
-        return cv2.StereoSGBM_create(
-            minDisparity=self.min_disparity,
-            numDisparities=self.num_disparities,
-            blockSize=self.block_size,
-            P1=self.p1,
-            P2=self.p2,
-            disp12MaxDiff=self.disp12_max_diff,
-            preFilterCap=self.pre_filter_cap,
-            uniquenessRatio=self.uniqueness_ratio,
-            speckleWindowSize=self.speckle_window_size,
-            speckleRange=self.speckle_range,
-            mode=self.MODES[self.mode],
-        )
-
-
-def sgbm_disparity(left: np.ndarray, right: np.ndarray, params: SGBMParams) -> np.ndarray:
-    """StereoSGBM on uint8 RGB views; pixels it leaves without a match are NaN."""
-    bgr = [cv2.cvtColor(np.ascontiguousarray(v), cv2.COLOR_RGB2BGR) for v in (left, right)]
-    raw = params.matcher().compute(*bgr).astype(np.float32) / 16.0  # fixed point, 4 bits
-    return np.where(raw >= params.min_disparity, raw, np.nan).astype(np.float32)
-
-
-def _fill_along_last(d: np.ndarray) -> np.ndarray:
-    """Each NaN takes min(nearest finite value before it, nearest after it) along
-    the last axis, or the one that exists at a border."""
-    n = d.shape[-1]
-    known = np.isfinite(d)
-    idx = np.broadcast_to(np.arange(n), d.shape)
-    prev = np.maximum.accumulate(np.where(known, idx, -1), axis=-1)
-    nxt = np.minimum.accumulate(np.where(known, idx, n)[..., ::-1], axis=-1)[..., ::-1]
-    take = lambda i: np.where(  # noqa: E731
-        (i >= 0) & (i < n), np.take_along_axis(d, np.clip(i, 0, n - 1), -1), np.nan
-    )
-    return np.where(known, d, np.fmin(take(prev), take(nxt)))
-
-
-def fill_background(disparity: np.ndarray) -> np.ndarray:
-    """The KITTI devkit's `interpolateBackground` for missing predictions: holes
-    in a row take the smaller (farther) of the disparities on either side, row
-    ends are extended, then rows without any value are filled the same way
-    along columns. An image without a single value stays NaN."""
-    filled = _fill_along_last(np.asarray(disparity, np.float32))
-    if not np.isfinite(filled).all():
-        filled = _fill_along_last(filled.T).T
-    return filled
 
 
 def mean_training_disparity(config: ConfigDict, scenes: int = MEAN_DISPARITY_SCENES) -> float:
@@ -347,116 +254,6 @@ def _number(value: Any) -> str:
     return f"{value:.2f}" if math.isfinite(value) else str(value)
 
 
-# --------------------------------------------------------------------------- figures
-
-
-FIGURE_TILE_WIDTH = 384  # tiles are upscaled (nearest neighbour) to at least this width
-ERROR_RANGE = 4.0  # px: the error maps' colour scale runs from 0 to this (and above)
-
-
-def _label(image: np.ndarray, text: str) -> np.ndarray:
-    """`image` (RGB uint8) with a caption strip on top."""
-    scale = image.shape[1] / 256  # the text grows with the tile
-    height = int(round(14 * max(scale, 1.0)))
-    strip = np.full((height, image.shape[1], 3), 255, np.uint8)
-    font = 0.35 * max(scale, 1.0)
-    cv2.putText(strip, text, (2, height - 3), cv2.FONT_HERSHEY_SIMPLEX, font, (0, 0, 0), 1,
-                cv2.LINE_AA)  # fmt: skip
-    return np.concatenate([strip, image], axis=0)
-
-
-def error_map(prediction: np.ndarray, gt: np.ndarray, limit: float = ERROR_RANGE) -> np.ndarray:
-    """|prediction - gt| as inferno RGB uint8 over [0, limit] px (black = exact,
-    yellow = limit or more; non-finite predictions are yellow too)."""
-    err = np.abs(prediction.astype(np.float64) - gt)
-    scaled = np.where(np.isfinite(err), np.clip(err / limit, 0.0, 1.0), 1.0)
-    gray = np.round(scaled * 255).astype(np.uint8)
-    return cv2.cvtColor(cv2.applyColorMap(gray, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
-
-
-def write_pair_figures(
-    config: ConfigDict,
-    predictors: Mapping[str, Callable[[Mapping[str, Any]], np.ndarray]],
-    out_dir: Path,
-    count: int = FIGURE_PAIRS,
-) -> list[Path]:
-    """`pairNN_color.png`: left view, ground truth, model, the model's error,
-    SGBM, SGBM's error. Disparities share one colour scale (turbo over the
-    ground truth's robust range; near is red), errors another (inferno over
-    0..ERROR_RANGE px). The 64x128 tiles are upscaled by an integer factor with
-    nearest-neighbour sampling, so each pixel stays a visible block."""
-    from nbs_jax.inference.predictor import COLOR_PERCENTILES, colorize
-
-    source, _ = eval_source(config)
-    paths = []
-    for i in range(min(count, len(source))):
-        sample = source[i]
-        gt = sample["disparity"]
-        maps = {"ground truth": gt}
-        maps.update({name: predictors[name](sample) for name in ("model", "sgbm")})
-        # One colorize call over the side-by-side maps, clipped to the ground
-        # truth's robust range (which the clipped ground truth spans), gives
-        # them one scale.
-        lo, hi = np.percentile(gt, COLOR_PERCENTILES)
-        stacked = np.concatenate([np.clip(m, lo, hi) for m in maps.values()], axis=1)
-        coloured = colorize(stacked, np.isfinite(stacked), percentiles=(0.0, 100.0))
-        w = gt.shape[1]
-        tiles = {"left view": sample["left"]}
-        for k, name in enumerate(maps):
-            tiles[name] = coloured[:, k * w : (k + 1) * w]
-            if name != "ground truth":
-                tiles[f"{name} |error| 0-{ERROR_RANGE:g} px"] = error_map(maps[name], gt)
-        factor = max(1, -(-FIGURE_TILE_WIDTH // w))  # ceil
-        row = [
-            _label(cv2.resize(t, None, fx=factor, fy=factor, interpolation=cv2.INTER_NEAREST), n)
-            for n, t in tiles.items()
-        ]
-        gap = np.full((row[0].shape[0], 4, 3), 255, np.uint8)
-        figure = np.concatenate([x for tile in row for x in (tile, gap)][:-1], axis=1)
-        path = out_dir / f"pair{i:02d}_color.png"
-        cv2.imwrite(str(path), cv2.cvtColor(figure, cv2.COLOR_RGB2BGR))
-        paths.append(path)
-    return paths
-
-
-def write_loss_curve(workdir: Path, rows: Mapping[str, Any], path: Path) -> Path:
-    """Training loss (and its L1 / gradient-matching terms) per logged step, and
-    the held-out EPE of the periodic evaluations beside the baselines'."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from nbs_jax.train.writers import read_jsonl
-
-    records = read_jsonl(workdir / "metrics.jsonl")
-    train = [r for r in records if "loss" in r]
-    evals = [r for r in records if "eval/all/epe" in r]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
-    ax = axes[0]
-    for key in ("loss", "l1", "gm"):
-        points = [(r["step"], r[key]) for r in train if key in r]
-        if points:
-            ax.plot(*zip(*points, strict=True), label=key)
-    ax.set(xlabel="step", ylabel="training loss", title="training loss (mean per log interval)")
-    ax.legend()
-    ax = axes[1]
-    if evals:
-        ax.plot([r["step"] for r in evals], [r["eval/all/epe"] for r in evals], "o-", label="model")
-    for name, style in (("constant", "--"), ("sgbm", ":")):
-        epe = rows.get(name, {}).get("all", {}).get("epe")
-        if epe is not None and math.isfinite(epe):
-            ax.axhline(epe, linestyle=style, color="gray", label=name)
-    final = rows.get("model", {}).get("all", {}).get("epe")
-    if final is not None and train:
-        ax.plot([train[-1]["step"]], [final], "k*", markersize=10, label="model (final)")
-    ax.set(xlabel="step", ylabel="EPE (px)", title="held-out EPE, all pixels")
-    ax.legend()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
 # --------------------------------------------------------------------------- the run
 
 
@@ -543,7 +340,7 @@ def run(
         title=f"{config.eval.samples} held-out pairs, {steps} training steps; "
         "EPE in px, bad@X in % of pixels",
     )
-    figures = write_pair_figures(config, predictors, workdir)
+    figures = write_pair_figures(eval_source(config)[0], predictors, workdir)
     curve = write_loss_curve(workdir, rows, workdir / "loss_curve.png")
     density = rows["sgbm"]["density"]
     echo(table)

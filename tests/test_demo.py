@@ -7,9 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from nbs_jax import demo
+from nbs_jax import demo, viz
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError
+from nbs_jax.eval import baselines
 
 
 def test_plan_scales_every_length_with_the_budget():
@@ -37,20 +38,20 @@ def test_fill_background_follows_the_kitti_devkit():
         ],
         np.float32,
     )
-    out = demo.fill_background(d)
+    out = baselines.fill_background(d)
     np.testing.assert_array_equal(out[0], [5, 5, 5, 5, 5, 9, 9])
     np.testing.assert_array_equal(out[1], np.fmin(out[0], out[2]))
     np.testing.assert_array_equal(out[2], d[2])
-    assert np.isnan(demo.fill_background(np.full((2, 3), np.nan))).all()
+    assert np.isnan(baselines.fill_background(np.full((2, 3), np.nan))).all()
 
 
 def test_sgbm_finds_a_constant_shift():
     rng = np.random.default_rng(0)
     texture = (rng.random((48, 112, 3)) * 255).astype(np.uint8)
     left, right = texture[:, 16:96], texture[:, 22:102]  # right(x - 6) == left(x)
-    params = demo.SGBMParams.for_range(1, 16)
+    params = baselines.SGBMParams.for_range(1, 16)
     assert params.num_disparities % 16 == 0 and params.min_disparity == 1
-    d = demo.sgbm_disparity(left, right, params)
+    d = baselines.sgbm_disparity(left, right, params)
     matched = np.isfinite(d)
     assert matched[:, 24:].mean() > 0.9  # the left band without a match is NaN
     assert np.median(np.abs(d[matched] - 6)) < 0.25
@@ -93,7 +94,7 @@ def test_demo_trains_evaluates_and_leaves_a_usable_checkpoint(tmp_path):
                 assert np.isfinite(results[row][region][key]), (row, region, key)
     assert results["sgbm"]["params"]["P2"] == 32 * 3 * results["sgbm"]["params"]["block_size"] ** 2
     assert 0 < results["sgbm"]["density"] < 1
-    assert len(list(tmp_path.glob("*_color.png"))) == demo.FIGURE_PAIRS
+    assert len(list(tmp_path.glob("*_color.png"))) == viz.FIGURE_PAIRS
     assert (tmp_path / "loss_curve.png").stat().st_size > 0
 
     predictor = Predictor.from_checkpoint(tmp_path)

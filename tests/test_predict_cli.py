@@ -9,11 +9,11 @@ from helpers import TINY_MODEL, random_params
 
 from nbs_jax.checkpoint import save_checkpoint
 from nbs_jax.cli import main
-from nbs_jax.commands.predict import find_pairs, find_singles, pair_name, split_side
 from nbs_jax.config import load_config
 from nbs_jax.data import io
 from nbs_jax.errors import InputError
 from nbs_jax.inference import geometry
+from nbs_jax.inference.pairs import find_pairs, find_singles, pair_name, split_side
 
 TINY = [*TINY_MODEL, "resolution=(28,42)"]
 MIDDLEBURY_CALIB = (
