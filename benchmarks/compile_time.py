@@ -71,7 +71,7 @@ def child(args: argparse.Namespace) -> dict:
     from train_step import Case
 
     from nbs_jax.config import parse_resolution
-    from nbs_jax.train.state import abstract_params
+    from nbs_jax.model import abstract_params
 
     name, size_overrides, default_resolution = SIZES[args.size]
     h, w = parse_resolution(args.resolution or default_resolution)
@@ -86,9 +86,9 @@ def child(args: argparse.Namespace) -> dict:
     config, model, tx = case.config, case.model, case.tx
     row = {"scan_layers": args.scan}
     if args.scan:
-        row["segments"] = [f"{s.name}: {s.repeats} x {s.period}" for s in model.encoder.segments()]
+        row["segments"] = [f"{s.name}: {s.length} blocks" for s in model.encoder.segments()]
 
-    params = abstract_params(model, config)
+    params = abstract_params(config, model)
     image = jax.ShapeDtypeStruct((1, h, w, 3), jnp.float32)
     forward = jax.jit(lambda p, left, right: model.apply({"params": p}, left, right))
     lowered, row["forward_lower_s"] = _timed(lambda: forward.lower(params, image, image))

@@ -207,8 +207,8 @@ def score(config: ConfigDict, params, samples: list[dict]) -> dict[str, float]:
     capture = not config.model.early_fusion
     if capture:
         model = routing.capturing(model)
-    prefix = 1 + model.encoder.num_registers
-    patch = model.encoder.patch_size
+    prefix = model.config.prefix
+    patch = model.config.patch_size
 
     @jax.jit
     def forward(params, left, right, disp, valid):
@@ -216,7 +216,7 @@ def score(config: ConfigDict, params, samples: list[dict]) -> dict[str, float]:
             return model.apply({"params": params}, left, right), jnp.zeros(()), jnp.zeros(())
         pred, state = model.apply({"params": params}, left, right, mutable=["intermediates"])
         first = next(
-            iter(routing.captured_qk(state["intermediates"], model.encoder.global_layers).values())
+            iter(routing.captured_qk(state["intermediates"], model.config.global_layers).values())
         )
         mass, chance = routing.routing_mass(first, disp, valid, patch, prefix)
         return pred, mass.max(), chance

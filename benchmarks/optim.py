@@ -68,7 +68,7 @@ def time_step(step, params, state, grads, iters):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--size", default="B", help="encoder size (nbs_jax.model.vit.VIT_SIZES)")
+    parser.add_argument("--size", default="B", help="encoder size (nbs_jax.model.config.VIT_SIZES)")
     parser.add_argument(
         "--repeats", type=int, default=3, help="timed runs per optimizer (0: FLOP counts only)"
     )

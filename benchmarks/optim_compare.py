@@ -33,6 +33,7 @@ import numpy as np
 import optax
 
 from nbs_jax.config import base_config
+from nbs_jax.model.config import ModelConfig
 from nbs_jax.model.vit import Encoder
 from nbs_jax.optim import build_optimizer
 
@@ -104,7 +105,7 @@ class Classifier(nn.Module):
 
     @nn.compact
     def __call__(self, images: jax.Array) -> jax.Array:
-        encoder = Encoder(
+        config = ModelConfig(
             width=self.width,
             depth=self.depth,
             num_heads=self.num_heads,
@@ -114,8 +115,9 @@ class Classifier(nn.Module):
             pos_grid=6,
             view_embedding=False,
             layerscale_init=0.1,  # DINOv2's 1e-5 suits fine-tuning, not training from scratch
-            name="encoder",
+            decoder_layers=(self.depth - 1,) * 4,  # no decoder here; any valid layers
         )
+        encoder = Encoder(config, name="encoder")
         (tokens,) = encoder(images[:, None], (self.depth - 1,))
         return nn.Dense(len(SHAPES), name="head")(tokens[:, 0, 0])
 

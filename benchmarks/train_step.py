@@ -42,12 +42,15 @@ import numpy as np  # noqa: E402
 from _common import matmul_flops_per_s  # noqa: E402
 
 from nbs_jax.config import load_config  # noqa: E402
-from nbs_jax.model import build_model  # noqa: E402
+from nbs_jax.model import (
+    abstract_params,
+    build_model,  # noqa: E402
+)
 from nbs_jax.optim import build_optimizer  # noqa: E402
 from nbs_jax.train import mesh as mesh_lib  # noqa: E402
 from nbs_jax.train import partitioning  # noqa: E402
 from nbs_jax.train.loop import tokens_per_pair  # noqa: E402
-from nbs_jax.train.state import TrainState, abstract_params, state_shardings  # noqa: E402
+from nbs_jax.train.state import TrainState, state_shardings  # noqa: E402
 from nbs_jax.train.step import make_train_step  # noqa: E402
 
 GB = 1024**3
@@ -64,7 +67,7 @@ class Case:
         self.mesh = mesh_lib.make_mesh(c.mesh, jax.devices()[:devices])
         self.rules = partitioning.logical_rules(c.mesh, self.mesh)
         self.model = build_model(c)
-        self.tx, self.schedules = build_optimizer(c, abstract_params(self.model, c))
+        self.tx, self.schedules = build_optimizer(c, abstract_params(c, self.model))
         self.abstract, self.shardings = state_shardings(
             self.model, c, self.tx, self.mesh, self.rules
         )

@@ -40,7 +40,7 @@ def base_config() -> ConfigDict:
     c.resolution = (546, 966)
 
     c.model = ConfigDict()
-    c.model.size = "L"  # one of nbs_jax.model.vit.VIT_SIZES; width etc. follow from it
+    c.model.size = "L"  # one of nbs_jax.model.config.VIT_SIZES; width etc. follow from it
     # Non-zero values override the size's width/depth/heads/MLP width.
     c.model.width = 0
     c.model.depth = 0
@@ -63,7 +63,7 @@ def base_config() -> ConfigDict:
     c.model.attention_remat_queries = False
     c.model.dtype = "float32"  # compute dtype; params stay float32
     c.model.remat = False  # rematerialise each transformer block
-    # What remat keeps for the backward pass (nbs_jax.model.vit.REMAT_POLICIES):
+    # What remat keeps for the backward pass (nbs_jax.model.config.REMAT_POLICIES):
     # "nothing_saveable" (least memory), "dots_saveable" (every matmul output)
     # or "dots_with_no_batch_dims_saveable" (projections and MLP, not attention).
     c.model.remat_policy = "nothing_saveable"
@@ -72,7 +72,7 @@ def base_config() -> ConfigDict:
     # XLA:CPU. Stacked params get a leading 'layers' axis; checkpoints and
     # init_from convert between the two layouts.
     c.model.scan_layers = False
-    # Options for training from scratch (nbs_jax.model.vit.AttentionOptions); all off
+    # Options for training from scratch (nbs_jax.model.from_scratch); all off
     # in the paper's configs, which start from DINOv2.
     c.model.qk_norm = False  # LayerNorm with a learnable gain on q and k
     c.model.rope = False  # 2D axial RoPE on patch tokens' q and k
@@ -251,11 +251,6 @@ def base_config() -> ConfigDict:
     c.data.augment.stretch_prob = 0.8
     c.data.augment.yjitter = 2  # px of vertical offset of the right crop
     c.data.augment.flip_prob = 0.0  # view-swapping flip; only samples with right disparity
-    # Disparity curriculum for synthetic sources: the largest disparity grows
-    # linearly from max_disp_start to each source's own max_disp over `steps`.
-    c.data.curriculum = ConfigDict()
-    c.data.curriculum.max_disp_start = 0.0  # 0 = off
-    c.data.curriculum.steps = 0
 
     # Not type-safe, so a config file may write e.g. a tuple schedule over "nbs";
     # `--set` overrides are still type-checked by `_coerce`.

@@ -8,13 +8,12 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from nbs_jax.config import ConfigDict
-from nbs_jax.model.nbs import abstract_params, build_model, count_params, vit_size
-from nbs_jax.model.vit import global_layers
+from nbs_jax.model import abstract_params, build_model, count_params
+from nbs_jax.model.config import global_layers, vit_size
 
 
 @dataclass(frozen=True)
@@ -57,8 +56,7 @@ def forward_cost(config: ConfigDict, batch: int = 1) -> ForwardCost:
     # attention and scanned layers run in loops, whose bodies XLA's cost
     # analysis counts once. The arithmetic is the same.
     model = build_model(config, attention="xla", scan_layers=False)
-    boxed = abstract_params(config, model)
-    params = nn.unbox(boxed)
+    params = abstract_params(config, model)
     h, w = config.resolution
     p = config.model.patch_size
     grid = (h // p, w // p)

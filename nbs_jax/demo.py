@@ -51,7 +51,7 @@ PRESENTATION_KEYS = ("train.progress_bar ",)
 def plan(config: ConfigDict, minutes: float) -> ConfigDict:
     """The config's run rescaled from its `demo.minutes` budget to `minutes`.
 
-    Every length (steps, warmup, curriculum, attention-aux decay, checkpoint
+    Every length (steps, warmup, attention-aux decay, checkpoint
     interval, eval interval) scales with the budget, so that `--minutes 60` is
     the same recipe, four times longer. The config's own budget returns it
     unchanged.
@@ -68,7 +68,6 @@ def plan(config: ConfigDict, minutes: float) -> ConfigDict:
     out.train.steps = steps
     out.optim.total_steps = steps
     out.optim.warmup_steps = min(scaled(config.optim.warmup_steps, 1), steps - 1)
-    out.data.curriculum.steps = scaled(config.data.curriculum.steps, 1)
     out.loss.attention_aux.decay_steps = scaled(config.loss.attention_aux.decay_steps, 1)
     out.checkpoint.every = scaled(config.checkpoint.every, 1)
     out.eval.every = scaled(config.eval.every, 1)
@@ -118,7 +117,7 @@ def _differences(old: Mapping[str, Any], new: Mapping[str, Any], prefix: str = "
 
 def mean_training_disparity(config: ConfigDict, scenes: int = MEAN_DISPARITY_SCENES) -> float:
     """Mean ground-truth disparity over the first training scenes of each source
-    of `data.train`, as rendered (no augmentation, no curriculum), weighted
+    of `data.train`, as rendered (no augmentation), weighted
     like the mixture."""
     from nbs_jax.data.pipeline import open_train_source, parse_mixture
 

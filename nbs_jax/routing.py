@@ -17,14 +17,13 @@ the token's pixels.
   routing. The paper's configs never use it; it is decayed to zero early so
   the finished model is trained by the paper's loss alone.
 
-q and k are what `Attention` sows with `AttentionOptions.capture_qk`: the
+q and k are what `Attention` sows with `ModelConfig.capture_qk`: the
 joint sequence of a global block, (B, 2 N, H, hd), views contiguous, N =
 prefix + h * w tokens per view.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Collection, Mapping
 from typing import Any
 
@@ -122,35 +121,29 @@ def routing_mass(
 
 def capturing(model: Any) -> Any:
     """`model` (an NBS) with its global blocks sowing q and k; same parameters."""
-    options = dataclasses.replace(model.encoder.options, capture_qk=True)
-    return model.clone(encoder=model.encoder.clone(options=options))
+    return model.clone(config=model.config.replace(capture_qk=True))
 
 
 def captured_qk(
     intermediates: Mapping[str, Any], global_layers: Collection[int]
 ) -> dict[str, tuple[jax.Array, jax.Array]]:
     """The (q, k) of each of `global_layers` (the encoder's), by block name
-    (`block_NN`), in layer order. A scanned encoder sows per segment unit, with
-    a leading scan axis, and a unit whose scope varies over the scan sows in
-    every layer: those are split into their layers and the local ones dropped."""
-    blocks = intermediates["encoder"]
+    (`block_NN`), in layer order. A scanned encoder sows with a leading scan
+    axis, in every layer when its scope varies over the scan: those are split
+    into their layers and the local ones dropped."""
     keep = {scan.block_name(i) for i in global_layers}
     found = {}
-    for name, node in blocks.items():
+    for name, node in intermediates["encoder"].items():
         span = scan.segment_span(name)
-        units = node.items() if span else [(None, node)]
-        for unit, sown in units:
-            if "attn" not in sown or "qk" not in sown["attn"]:
-                continue
-            q, k = sown["attn"]["qk"][0]
-            if span is None:
-                found[name] = (q, k)
-                continue
-            repeats = q.shape[0]  # unit j of the segment: layers first + r * period + j
-            period = (span[1] - span[0] + 1) // repeats
-            j = int(unit.removeprefix("unit_"))
-            for r in range(repeats):
-                found[scan.block_name(span[0] + r * period + j)] = (q[r], k[r])
+        sown = node[scan.unit_name(0)] if span else node
+        if "attn" not in sown or "qk" not in sown["attn"]:
+            continue
+        q, k = sown["attn"]["qk"][0]
+        if span is None:
+            found[name] = (q, k)
+        else:
+            for step in range(q.shape[0]):
+                found[scan.block_name(span[0] + step)] = (q[step], k[step])
     return {name: qk for name, qk in sorted(found.items()) if name in keep}
 
 
@@ -159,6 +152,6 @@ def aux_weight(config_aux: Any, step: jax.Array) -> jax.Array:
     weight = jnp.asarray(float(config_aux.weight), jnp.float32)
     if int(config_aux.decay_steps) <= 0:
         return weight
-    final = float(config_aux.get("final_weight", 0.0))
+    final = float(config_aux.final_weight)
     frac = jnp.clip(1 - step.astype(jnp.float32) / float(config_aux.decay_steps), 0.0, 1.0)
     return final + (weight - final) * frac

@@ -114,19 +114,6 @@ def test_two_processes_see_disjoint_halves_of_the_global_batch():
         pipeline.build_train_iterator(tiny_config(), 0, 3)
 
 
-def test_curriculum_caps_synthetic_disparity():
-    c = tiny_config(train=(("synthetic:100@seed=0,h=30,w=48,max_disp=12", 1.0),))
-    c.data.augment.enabled = False
-    c.data.curriculum.max_disp_start = 3.0
-    c.data.curriculum.steps = 1000
-    first = next(pipeline.build_train_iterator(c))
-    # A crop only, upscaled by at most (24 + 4) / 24 to cover the crop.
-    assert first["disparity"].max() <= 3.0 * 30 / 24 + 1e-3
-    assert pipeline.Curriculum(3.0, 10).cap(5, 12.0) == pytest.approx(7.5)
-    assert pipeline.Curriculum(3.0, 10).cap(50, 12.0) == 12.0
-    assert pipeline.Curriculum(0.0, 10).cap(5, 12.0) is None
-
-
 class Flaky:
     """A source whose every third sample is a corrupt file."""
 

@@ -110,15 +110,6 @@ def test_textures_are_varied_and_learnable():
     assert stds.max() > 3 * stds.min()  # and they differ in how much
 
 
-def test_curriculum_cap_keeps_the_layout():
-    src = SyntheticStereo(length=2, seed=4, height=40, width=64, min_disp=1, max_disp=30)
-    full, capped = src.render(0), src.render(0, max_disp=10)
-    assert capped["disparity"].max() <= 10 + 1e-3 < full["disparity"].max()
-    # The same surfaces, with disparities rescaled from [1, 30] to [1, 10].
-    expected = 1 + (full["disparity"] - 1) * (9 / 29)
-    assert np.mean(np.abs(capped["disparity"] - expected) < 0.05) > 0.6
-
-
 def test_from_spec():
     src = SyntheticStereo.from_spec("64@seed=123,h=28,w=54,max_disp=12,photometric=0")
     assert (len(src), src.seed, src.height, src.width) == (64, 123, 28, 54)

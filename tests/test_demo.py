@@ -20,7 +20,6 @@ def test_plan_scales_every_length_with_the_budget():
     assert same.optim.warmup_steps == config.optim.warmup_steps
     four = demo.plan(config, 4 * config.demo.minutes)
     assert four.train.steps == four.optim.total_steps == 4 * config.train.steps
-    assert four.data.curriculum.steps == 4 * config.data.curriculum.steps
     aux = config.loss.attention_aux.decay_steps
     assert four.loss.attention_aux.decay_steps == 4 * aux
     assert 0 < four.optim.warmup_steps < four.train.steps

@@ -2,7 +2,6 @@
 go, converting trees between the layouts, and that the scanned encoder is
 the same network as the unrolled one (outputs, gradients, Muon, captured q/k)."""
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,8 +14,10 @@ from jax.sharding import PartitionSpec as P
 from nbs_jax import routing
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError
-from nbs_jax.model import abstract_params, build_model
+from nbs_jax.model import abstract_params, build_model, param_logical_axes
+from nbs_jax.model.config import REMAT_POLICIES, global_layers
 from nbs_jax.model.scan import (
+    LayoutError,
     Segment,
     layout_of,
     relayout,
@@ -24,7 +25,6 @@ from nbs_jax.model.scan import (
     stack_layers,
     unstack_layers,
 )
-from nbs_jax.model.vit import REMAT_POLICIES, global_layers
 from nbs_jax.optim import matrix_specs, scale_by_muon
 
 # Depth 8 with global layers 3, 5, 7 and the decoder at 1, 2, 3, 7: one scan
@@ -40,8 +40,8 @@ def config(*overrides):
 def test_vit_l_is_one_segment_of_single_blocks():
     assert global_layers("nbs", 24) == (7, 9, 11, 13, 15, 17, 19, 21, 23)
     (segment,) = scan_segments(24)
-    assert segment == Segment(0, 1, 24) and segment.name == "blocks_00_23"
-    assert [segment.layer(r, 0) for r in range(24)] == list(range(24))
+    assert segment == Segment(0, 24) and segment.name == "blocks_00_23"
+    assert (segment.start, segment.stop) == (0, 24)
     with pytest.raises(ConfigError, match="at least one layer"):
         scan_segments(0)
 
@@ -49,7 +49,7 @@ def test_vit_l_is_one_segment_of_single_blocks():
 def test_older_scanned_layouts_convert_to_the_current_one():
     # The cut this module made before (segments ending at the decoder's layers
     # and at schedule changes), as an older checkpoint holds it.
-    old = (Segment(0, 1, 1), Segment(1, 2, 1), Segment(3, 1, 1))
+    old = (Segment(0, 1), Segment(1, 2), Segment(3, 1))
     tree = _tree(depth=4)
     stored = stack_layers(tree, old)
     assert layout_of(stored) == old
@@ -59,6 +59,10 @@ def test_older_scanned_layouts_convert_to_the_current_one():
     assert jax.tree.structure(moved) == jax.tree.structure(want)
     for a, b in zip(jax.tree.leaves(moved), jax.tree.leaves(want), strict=True):
         np.testing.assert_array_equal(a, b)
+    # Units of several blocks (a layout no release writes) are refused by name.
+    stored["encoder"]["blocks_01_02"]["unit_1"] = stored["encoder"]["blocks_01_02"]["unit_0"]
+    with pytest.raises(LayoutError, match="unit_1"):
+        layout_of(stored)
 
 
 def _tree(seed=0, depth=4):
@@ -72,7 +76,7 @@ def _tree(seed=0, depth=4):
 
 def test_stack_and_unstack_invert_each_other():
     tree = _tree()
-    segments = (Segment(0, 1, 2), Segment(2, 2, 1))
+    segments = (Segment(0, 2), Segment(2, 2))
     stacked = stack_layers(tree, segments)
     enc = stacked["encoder"]
     assert sorted(enc) == ["blocks_00_01", "blocks_02_03", "cls_token"]
@@ -81,7 +85,7 @@ def test_stack_and_unstack_invert_each_other():
         tree["encoder"]["block_01"]["attn"]["kernel"],
     )
     np.testing.assert_array_equal(
-        enc["blocks_02_03"]["unit_1"]["attn"]["bias"][0],
+        enc["blocks_02_03"]["unit_0"]["attn"]["bias"][1],
         tree["encoder"]["block_03"]["attn"]["bias"],
     )
     assert isinstance(
@@ -95,16 +99,16 @@ def test_stack_and_unstack_invert_each_other():
     assert relayout(tree, None, None) is tree
     # A layout that does not cover the tree's blocks is refused.
     with pytest.raises(ValueError, match="needs 0-5"):
-        stack_layers(tree, (Segment(0, 2, 3),))
+        stack_layers(tree, (Segment(0, 6),))
     with pytest.raises(ValueError, match="laid out as"):
-        unstack_layers(stacked, (Segment(0, 1, 4),))
+        unstack_layers(stacked, (Segment(0, 4),))
 
 
 def test_optimizer_states_and_restore_targets_convert():
     # Anything mirroring the params: optax states with MaskedNode holes, and
     # ShapeDtypeStructs / NamedShardings of a restore target.
     params = _tree()
-    segments = (Segment(0, 2, 2),)
+    segments = (Segment(0, 4),)
     labels = jax.tree.map(lambda x: "a" if np.ndim(x) == 2 else "b", params)
     tx = optax.partition({"a": optax.adam(1.0), "b": optax.sgd(1.0, momentum=0.9)}, labels)
     state = tx.init(params)
@@ -125,8 +129,8 @@ def test_optimizer_states_and_restore_targets_convert():
         ),
         params,
     )
-    kernel = stack_layers(sds, segments)["encoder"]["blocks_00_03"]["unit_1"]["attn"]["kernel"]
-    assert kernel.shape == (2, 3, 2) and kernel.sharding.spec == P(None, "fsdp")
+    kernel = stack_layers(sds, segments)["encoder"]["blocks_00_03"]["unit_0"]["attn"]["kernel"]
+    assert kernel.shape == (4, 3, 2) and kernel.sharding.spec == P(None, "fsdp")
     shardings = stack_layers(jax.tree.map(lambda x: x.sharding, sds), segments)
     assert shardings["encoder"]["blocks_00_03"]["unit_0"]["attn"]["bias"].spec == P(None, "fsdp")
     back = unstack_layers(stack_layers(sds, segments))
@@ -167,11 +171,11 @@ def models():
 
 def test_scanned_params_are_the_unrolled_ones_stacked(models):
     unrolled, scanned, params, stacked = models
-    boxed = abstract_params(scanned)
-    assert jax.tree.structure(nn.unbox(boxed)) == jax.tree.structure(stacked)
-    for want, got in zip(jax.tree.leaves(nn.unbox(boxed)), jax.tree.leaves(stacked), strict=True):
+    shapes = abstract_params(scanned)
+    assert jax.tree.structure(shapes) == jax.tree.structure(stacked)
+    for want, got in zip(jax.tree.leaves(shapes), jax.tree.leaves(stacked), strict=True):
         assert want.shape == got.shape
-    query = nn.get_partition_spec(boxed)["encoder"]["blocks_00_07"]["unit_0"]["attn"]["query"]
+    query = param_logical_axes(scanned)["encoder"]["blocks_00_07"]["unit_0"]["attn"]["query"]
     assert query["kernel"] == P("layers", "embed", "heads", "head_dim")
     n = lambda tree: sum(x.size for x in jax.tree.leaves(tree))
     assert n(stacked) == n(params)
@@ -227,8 +231,8 @@ def test_remat_policies(models):
             forward = jax.make_jaxpr(lambda p, m=model: m.apply({"params": p}, left, right))
             found = _remat_policies(forward(p).jaxpr)
             blocks = [f for f in found if f is REMAT_POLICIES[policy]]
-            # One rematerialised block per layer unrolled, per unit position scanned.
-            bodies = sum(s.period for s in model.encoder.segments()) if scan else cfg.model.depth
+            # One rematerialised block per layer unrolled, per segment scanned.
+            bodies = len(model.encoder.segments()) if scan else cfg.model.depth
             assert len(blocks) == bodies, (policy, scan, len(found))
             # A scanned block whose scope varies recomputes its attention core
             # (policy None) where the block's own policy would save the scores.
@@ -273,7 +277,7 @@ def test_captured_qk_are_named_by_layer_in_both_layouts(models):
     def captured(cfg, p):
         model = routing.capturing(build_model(cfg))
         run = jax.jit(lambda p: model.apply({"params": p}, left, right, mutable=["intermediates"]))
-        return routing.captured_qk(run(p)[1]["intermediates"], model.encoder.global_layers)
+        return routing.captured_qk(run(p)[1]["intermediates"], model.config.global_layers)
 
     got, want = captured(scanned, stacked), captured(unrolled, params)
     assert list(got) == list(want) == ["block_03", "block_05", "block_07"]

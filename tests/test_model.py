@@ -1,13 +1,19 @@
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.sharding import PartitionSpec as P
 
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError, InputError
-from nbs_jax.model import abstract_params, build_model, count_params, init_params
-from nbs_jax.model.vit import default_decoder_layers, global_layers
+from nbs_jax.model import (
+    abstract_params,
+    build_model,
+    count_params,
+    init_params,
+    param_logical_axes,
+)
+from nbs_jax.model.config import default_decoder_layers, global_layers
 
 
 def tiny_config(*overrides):
@@ -42,7 +48,7 @@ def test_vitl_parameter_count_matches_paper():
 
 def test_highres_config_has_296_grid():
     params = abstract_params(load_config("nbs_vitl_1932x1330"))
-    assert params["encoder"]["pos_embed"].value.shape == (296, 296, 1024)
+    assert params["encoder"]["pos_embed"].shape == (296, 296, 1024)
 
 
 @pytest.mark.parametrize("hw", [(56, 84), (70, 42), (28, 28), (42, 126)])
@@ -95,7 +101,7 @@ def test_global_layers_read_the_right_view(params):
 def _slot_tokens(config, params, a, b):
     """Tokens of image `a` when it sits in slot 0, and when it sits in slot 1."""
     enc = build_model(config).encoder
-    run = jax.jit(lambda x: enc.apply({"params": params["encoder"]}, x, (enc.depth - 1,))[0])
+    run = jax.jit(lambda x: enc.apply({"params": params["encoder"]}, x, (enc.config.depth - 1,))[0])
     first = run(jnp.stack([a, b], axis=1))[:, 0]
     second = run(jnp.stack([b, a], axis=1))[:, 1]
     return first, second
@@ -137,7 +143,7 @@ def test_blocked_attention_model_equals_xla_model(tiny):
     config, model, params = tiny
     left, right = images((1, 56, 84, 3))
     xla = jax.jit(model.apply)({"params": params}, left, right)
-    blocked = build_model(config, attention="blocked", block_size=16)
+    blocked = build_model(config, attention="blocked", attention_block_size=16)
     np.testing.assert_allclose(
         np.asarray(jax.jit(blocked.apply)({"params": params}, left, right)),
         np.asarray(xla),
@@ -207,9 +213,9 @@ def test_decoder_remat_same_params_outputs_and_gradients(tiny, extra):
 
 def test_attention_remat_queries_reaches_the_encoder():
     # Off by default (the backward of every existing config is unchanged).
-    assert not build_model(tiny_config()).encoder.options.remat_queries
+    assert not build_model(tiny_config()).config.attention_remat_queries
     on = build_model(tiny_config("model.attention_remat_queries=true"))
-    assert on.encoder.options.remat_queries
+    assert on.config.attention_remat_queries
 
 
 def test_schedules():
@@ -231,13 +237,13 @@ def test_decoder_layers():
 
 
 def test_params_carry_logical_axes():
-    boxed = abstract_params(tiny_config())
-    enc = boxed["encoder"]
-    assert enc["block_00"]["attn"]["query"]["kernel"].names == ("embed", "heads", "head_dim")
-    assert enc["block_00"]["attn"]["out"]["kernel"].names == ("heads", "head_dim", "embed")
-    assert enc["block_00"]["mlp"]["fc1"]["kernel"].names == ("embed", "mlp")
-    leaves = jax.tree.leaves(boxed, is_leaf=lambda x: isinstance(x, nn.Partitioned))
-    assert all(isinstance(x, nn.Partitioned) for x in leaves)
+    axes = param_logical_axes(tiny_config())
+    enc = axes["encoder"]
+    assert enc["block_00"]["attn"]["query"]["kernel"] == P("embed", "heads", "head_dim")
+    assert enc["block_00"]["attn"]["out"]["kernel"] == P("heads", "head_dim", "embed")
+    assert enc["block_00"]["mlp"]["fc1"]["kernel"] == P("embed", "mlp")
+    leaves = jax.tree.leaves(axes, is_leaf=lambda x: isinstance(x, P))
+    assert leaves and all(isinstance(x, P) and len(x) for x in leaves)
 
 
 def test_bad_model_config_names_the_key():

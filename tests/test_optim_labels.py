@@ -168,9 +168,9 @@ def test_scanned_vit_l_gets_the_labels_of_its_unrolled_layers():
             assert label == want[path], path
             paths.add(path)
             continue
-        j = int(parts[2].removeprefix("unit_"))
-        for r in range(seg.repeats):  # every layer of the stack has this label and view
-            unrolled = "/".join(["encoder", f"block_{seg.layer(r, j):02d}", *parts[3:]])
+        assert parts[2] == "unit_0"
+        for layer in range(seg.start, seg.stop):  # every layer of the stack has this label
+            unrolled = "/".join(["encoder", f"block_{layer:02d}", *parts[3:]])
             assert label == want[unrolled], path
             spec = want_specs.get(unrolled)
             assert specs.get(path) == (spec and spec.shifted(1)), path

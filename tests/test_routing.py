@@ -83,7 +83,7 @@ def test_aux_loss_gradient_moves_attention_to_the_target():
 
 
 def test_aux_weight_decays_linearly_to_zero():
-    aux = ConfigDict({"weight": 2.0, "decay_steps": 100, "head": 0})
+    aux = ConfigDict({"weight": 2.0, "decay_steps": 100, "head": 0, "final_weight": 0.0})
     got = [float(routing.aux_weight(aux, jnp.asarray(s))) for s in (0, 50, 100, 500)]
     np.testing.assert_allclose(got, [2.0, 1.0, 0.0, 0.0])
     constant = ConfigDict({"weight": 0.5, "decay_steps": 0, "head": 0})
@@ -113,7 +113,7 @@ def test_loss_fn_adds_the_aux_term_only_when_on(weight):
         "disparity": rng.uniform(1, 12, (2, 28, 42)).astype(np.float32),
         "valid": np.ones((2, 28, 42), bool),
     }
-    loss, terms = make_loss_fn(model, config)(params, batch, jax.random.key(0), jnp.asarray(0))
+    loss, terms = make_loss_fn(model, config)(params, batch, jnp.asarray(0))
     if weight == 0:
         assert "attention_aux" not in terms
         np.testing.assert_allclose(float(loss), float(terms["l1"] + terms["gm"]), rtol=1e-6)

@@ -17,11 +17,10 @@ from helpers import TINY_MODEL, random_batch, random_params
 
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError
-from nbs_jax.model import abstract_params, build_model, sequence_parallel
+from nbs_jax.model import abstract_params, build_model, param_logical_axes, sequence_parallel
 from nbs_jax.model.scan import stack_layers, unstack_layers
 from nbs_jax.train import mesh as mesh_lib
 from nbs_jax.train import partitioning
-from nbs_jax.train.state import param_logical_axes
 from nbs_jax.train.step import check_sequence_layout, make_loss_fn
 
 OVERRIDES = [*TINY_MODEL, "resolution=(28,42)", "train.batch_size=4"]
@@ -40,7 +39,7 @@ def _loss_and_grads(config, params, devices):
     rules = partitioning.logical_rules(config.mesh, mesh)
     loss_fn = make_loss_fn(model, config)
     shardings = partitioning.tree_shardings(
-        param_logical_axes(model, config),
+        param_logical_axes(config, model),
         nn.unbox(abstract_params(config)),
         mesh,
         rules,
@@ -50,9 +49,7 @@ def _loss_and_grads(config, params, devices):
 
     def fn(params, batch):
         with nn.logical_axis_rules(rules):
-            (loss, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-                params, batch, jax.random.key(0), 0
-            )
+            (loss, _), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, 0)
         return loss, grads
 
     with jax.set_mesh(mesh):
@@ -153,7 +150,7 @@ def test_no_sequence_axis_changes_nothing():
     mesh = mesh_lib.make_mesh(config.mesh)
     rules = partitioning.logical_rules(config.mesh, mesh)
     assert rules == partitioning.PRESETS["fsdp_tp"]
-    assert partitioning.token_shards(mesh, rules) == 1
+    assert sequence_parallel.token_shards(mesh, rules) == 1
     with jax.set_mesh(mesh), nn.logical_axis_rules(rules):
         assert sequence_parallel.token_shards() == 1
     assert sequence_parallel.token_shards() == 1  # no mesh at all
@@ -165,7 +162,7 @@ def test_sequence_rule_joins_every_preset():
     assert dict(mesh.shape) == {"data": 2, "fsdp": 2, "sequence": 2, "tensor": 1}
     rules = partitioning.logical_rules(config.mesh, mesh)
     assert rules == (*partitioning.PRESETS["fsdp"], ("length", "sequence"))
-    assert partitioning.token_shards(mesh, rules) == 2
+    assert sequence_parallel.token_shards(mesh, rules) == 2
     assert partitioning.batch_shards(mesh, rules) == 4  # the batch is not split over sequence
     with jax.set_mesh(mesh), nn.logical_axis_rules(rules):
         assert sequence_parallel.token_shards() == 2

@@ -206,10 +206,11 @@ def test_tiny_signed_model_learns_negative_disparities():
     source (true disparity in [1, 10] px, offset 6 -> [-5, 4], ~80 % negative)
     through the real train step; held-out pixels with negative ground truth
     get negative predictions."""
+    from nbs_jax.model import abstract_params
     from nbs_jax.optim import build_optimizer
     from nbs_jax.train import mesh as mesh_lib
     from nbs_jax.train import partitioning
-    from nbs_jax.train.state import abstract_params, create_train_state, state_shardings
+    from nbs_jax.train.state import create_train_state, state_shardings
     from nbs_jax.train.step import make_eval_step, make_train_step
 
     steps = 150
@@ -219,7 +220,7 @@ def test_tiny_signed_model_learns_negative_disparities():
     mesh = mesh_lib.make_mesh(config.mesh, jax.devices()[:1])
     rules = partitioning.logical_rules(config.mesh, mesh)
     model = build_model(config)
-    tx, schedules = build_optimizer(config, abstract_params(model, config))
+    tx, schedules = build_optimizer(config, abstract_params(config, model))
     _, shardings = state_shardings(model, config, tx, mesh, rules)
     state = create_train_state(model, config, tx, shardings)
     step = make_train_step(model, config, tx, schedules, mesh, rules, shardings)

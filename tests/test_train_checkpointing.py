@@ -12,20 +12,14 @@ from nbs_jax.checkpoint import load_checkpoint, save_checkpoint
 from nbs_jax.config import load_config
 from nbs_jax.data.pipeline import build_train_iterator
 from nbs_jax.errors import CheckpointError, ConfigError
-from nbs_jax.model import build_model
+from nbs_jax.model import abstract_params, build_model, param_logical_axes
 from nbs_jax.model.pos_embed import upsample_grid
 from nbs_jax.model.scan import layout_of, stack_layers, unstack_layers
 from nbs_jax.optim import build_optimizer
 from nbs_jax.train import init_from, partitioning
 from nbs_jax.train import mesh as mesh_lib
 from nbs_jax.train.checkpointer import TrainCheckpointer
-from nbs_jax.train.state import (
-    TrainState,
-    abstract_params,
-    create_train_state,
-    param_logical_axes,
-    state_shardings,
-)
+from nbs_jax.train.state import TrainState, create_train_state, state_shardings
 
 DATA = [
     "resolution=(28,56)",
@@ -53,7 +47,6 @@ def _toy_state(mesh, specs, seed=0):
         step=jax.device_put(jnp.asarray(7, jnp.int32), replicated),
         params=params,
         opt_state=opt_state,
-        rng=jax.device_put(jnp.asarray([1, 2], jnp.uint32), replicated),
     )
 
 
@@ -111,9 +104,9 @@ class _Target:
         model = build_model(config)
         mesh = mesh_lib.make_mesh(config.mesh)
         rules = partitioning.logical_rules(config.mesh, mesh)
-        self.abstract = abstract_params(model, config)
+        self.abstract = abstract_params(config, model)
         self.shardings = partitioning.tree_shardings(
-            param_logical_axes(model, config), self.abstract, mesh, rules
+            param_logical_axes(config, model), self.abstract, mesh, rules
         )
 
     def load(self, **init):
@@ -177,7 +170,7 @@ def test_init_from_names_what_does_not_fit(tmp_path):
 
 def test_param_logical_axes_are_the_models_names():
     config = _config()
-    axes = param_logical_axes(build_model(config), config)
+    axes = param_logical_axes(config)
     assert axes["encoder"]["block_00"]["attn"]["query"]["kernel"] == P("embed", "heads", "head_dim")
     assert axes["decoder"]["head_conv1"]["kernel"] == P(None, None, "conv_in", "conv_out")
 
@@ -202,7 +195,7 @@ class _Run:
         self.model = build_model(c)
         mesh = mesh_lib.make_mesh(c.mesh)
         rules = partitioning.logical_rules(c.mesh, mesh)
-        self.tx, _ = build_optimizer(c, abstract_params(self.model, c))
+        self.tx, _ = build_optimizer(c, abstract_params(c, self.model))
         self.abstract, self.shardings = state_shardings(self.model, c, self.tx, mesh, rules)
 
     def random_state(self, seed=0):

@@ -9,14 +9,14 @@ import pytest
 from helpers import TINY_MODEL
 from jax.sharding import PartitionSpec as P
 
-from nbs_jax.config import ConfigDict, load_config
+from nbs_jax.config import config_from_dict, config_to_dict, load_config
 from nbs_jax.errors import ConfigError
-from nbs_jax.model import build_model
+from nbs_jax.model import abstract_params, build_model, param_logical_axes
 from nbs_jax.optim import build_optimizer
 from nbs_jax.optim.labels import path_str
 from nbs_jax.train import mesh as mesh_lib
 from nbs_jax.train import partitioning
-from nbs_jax.train.state import abstract_params, param_logical_axes, state_shardings
+from nbs_jax.train.state import state_shardings
 
 
 def _config(*overrides):
@@ -44,9 +44,10 @@ def test_mesh_sizes_fill_the_rest():
 
 
 def test_configs_saved_before_the_sequence_axis_load():
-    mesh_config = _config("mesh.fsdp=2").mesh.to_dict()
-    del mesh_config["sequence"], mesh_config["dcn_sequence"]
-    mesh = mesh_lib.make_mesh(ConfigDict(mesh_config))
+    # A saved config is merged onto base_config(), which supplies the new keys.
+    saved = config_to_dict(_config("mesh.fsdp=2"))
+    del saved["mesh"]["sequence"], saved["mesh"]["dcn_sequence"]
+    mesh = mesh_lib.make_mesh(config_from_dict(saved).mesh)
     assert dict(mesh.shape) == {"data": 4, "fsdp": 2, "sequence": 1, "tensor": 1}
 
 
@@ -135,7 +136,7 @@ def test_model_params_shard_as_the_presets_say():
     mesh = mesh_lib.make_mesh(config.mesh)
     rules = partitioning.logical_rules(config.mesh, mesh)
     shardings = partitioning.tree_shardings(
-        param_logical_axes(model, config), abstract_params(model, config), mesh, rules
+        param_logical_axes(config, model), abstract_params(config, model), mesh, rules
     )
     block = shardings["encoder"]["block_00"]
     assert block["attn"]["query"]["kernel"].spec == P("fsdp", "tensor", None)
@@ -160,7 +161,7 @@ def test_scanned_layers_shard_like_unrolled_ones_with_the_layers_axis_whole():
     mesh = mesh_lib.make_mesh(config.mesh)
     rules = partitioning.logical_rules(config.mesh, mesh)
     assert ("layers", None) in rules
-    tx, _ = build_optimizer(config, abstract_params(model, config))
+    tx, _ = build_optimizer(config, abstract_params(config, model))
     abstract, shardings = state_shardings(model, config, tx, mesh, rules)
     stack = shardings.params["encoder"]["blocks_00_07"]["unit_0"]
     query = abstract.params["encoder"]["blocks_00_07"]["unit_0"]["attn"]["query"]["kernel"]

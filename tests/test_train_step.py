@@ -16,12 +16,12 @@ from jax.sharding import PartitionSpec as P
 
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError
-from nbs_jax.model import build_model
+from nbs_jax.model import abstract_params, build_model, sequence_parallel
 from nbs_jax.model.scan import stack_layers, unstack_layers
 from nbs_jax.optim import build_optimizer
 from nbs_jax.train import mesh as mesh_lib
 from nbs_jax.train import partitioning
-from nbs_jax.train.state import abstract_params, create_train_state, state_shardings
+from nbs_jax.train.state import create_train_state, state_shardings
 from nbs_jax.train.step import check_batch_layout, make_train_step
 
 OVERRIDES = [
@@ -41,7 +41,7 @@ class Setup:
         self.rules = partitioning.logical_rules(self.config.mesh, self.mesh)
         self.model = build_model(self.config)
         self.tx, self.schedules = build_optimizer(
-            self.config, abstract_params(self.model, self.config)
+            self.config, abstract_params(self.config, self.model)
         )
         _, self.shardings = state_shardings(self.model, self.config, self.tx, self.mesh, self.rules)
 
@@ -109,7 +109,7 @@ def test_sequence_parallel_step_matches_one_device(reference):
     # Tokens split 4 ways (11 per view, padded to 12), the batch 2 ways;
     # tests/test_sequence_parallel.py checks more meshes, scan and RoPE.
     setup = Setup(["mesh.data=2", "mesh.sequence=4"], jax.devices())
-    assert partitioning.token_shards(setup.mesh, setup.rules) == 4
+    assert sequence_parallel.token_shards(setup.mesh, setup.rules) == 4
     state = jax.device_put(reference[0], setup.shardings)
     new_state, metrics = setup.step_fn()(state, random_batch(setup.config))
     _assert_same_step(reference, jax.device_get(new_state.params), jax.device_get(metrics))

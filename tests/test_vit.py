@@ -1,4 +1,4 @@
-"""The encoder's from-scratch options (nbs_jax.model.vit.AttentionOptions): each changes
+"""The encoder's from-scratch options (nbs_jax.model.from_scratch): each changes
 what it claims, and the defaults leave the paper's model exactly as it was."""
 
 import flax.linen as nn
@@ -11,13 +11,9 @@ from helpers import random_params
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError
 from nbs_jax.model import abstract_params, build_model, count_params, init_params
-from nbs_jax.model.vit import (
-    Attention,
-    AttentionOptions,
-    apply_rope,
-    relative_value_attention,
-    rope_tables,
-)
+from nbs_jax.model.attention import Attention
+from nbs_jax.model.config import ModelConfig
+from nbs_jax.model.from_scratch import apply_rope, relative_value_attention, rope_tables
 from nbs_jax.ops.attention import xla_attention
 
 BASE = ["model.size=test", "resolution=(56, 84)", "model.layerscale_init=1.0"]
@@ -151,8 +147,11 @@ def test_rope_values_needs_rope():
     assert np.isfinite(out).all() and np.abs(out - forward(cfg, params)).max() > 1e-2
 
 
-def _captured_logits(options, x):
-    attn = Attention(num_heads=2, options=options, capture=True)
+def _captured_logits(qk_norm, x):
+    width = x.shape[-1]
+    cfg = ModelConfig(width, 1, 2, 2 * width, decoder_layers=(0, 0, 0, 0), qk_norm=qk_norm)
+    attn = Attention(cfg, capture=True)
+    x = x[:, None]  # one view
     params = attn.init(jax.random.key(0), x)
     _, state = attn.apply(params, x, mutable=["intermediates"])
     q, k = state["intermediates"]["qk"][0]
@@ -162,10 +161,10 @@ def _captured_logits(options, x):
 def test_qk_norm_bounds_the_logit_scale():
     x = 1000.0 * jax.random.normal(jax.random.key(0), (1, 10, 32))
     hd = 16
-    normed, params = _captured_logits(AttentionOptions(qk_norm=True), x)
+    normed, params = _captured_logits(True, x)
     assert "query_norm" in params["params"] and "key_norm" in params["params"]
     assert np.abs(normed).max() <= np.sqrt(hd) * (1 + 1e-4)  # |q||k|/sqrt(hd), gains at 1
-    plain, _ = _captured_logits(AttentionOptions(), x)
+    plain, _ = _captured_logits(False, x)
     assert np.abs(plain).max() > 10 * np.sqrt(hd)  # without it the scale follows the input
 
 

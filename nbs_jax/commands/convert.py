@@ -108,7 +108,7 @@ def _verify(args, state, params, config, source) -> int:
         except ValueError as e:
             raise InputError(f"--verify-layers {args.verify_layers!r} is not a list of ints") from e
     else:
-        layers = build_model(config).decoder_layers
+        layers = build_model(config).config.decoder_layers
     if any(not 0 <= i < source.depth for i in layers):
         raise InputError(f"--verify-layers {layers} must lie in [0, {source.depth})")
     images = np.random.default_rng(0).uniform(size=(1, h, w, 3)).astype(np.float32)

@@ -416,7 +416,7 @@ def encoder_param_shapes(config: ConfigDict, **overrides: Any) -> dict:
     p = config.model.patch_size
     images = jnp.zeros((1, views, p, p, 3), jnp.float32)
     boxed = jax.eval_shape(
-        lambda r: encoder.init(r, images, (encoder.depth - 1,)), jax.random.key(0)
+        lambda r: encoder.init(r, images, (encoder.config.depth - 1,)), jax.random.key(0)
     )
     return nn.unbox(boxed["params"])
 
@@ -428,7 +428,9 @@ def _fresh_view_embed(config: ConfigDict) -> np.ndarray:
     p = config.model.patch_size
     images = jnp.zeros((1, 2, p, p, 3), jnp.float32)
     init = jax.jit(
-        lambda r: nn.unbox(encoder.init(r, images, (encoder.depth - 1,)))["params"]["view_embed"]
+        lambda r: nn.unbox(encoder.init(r, images, (encoder.config.depth - 1,)))["params"][
+            "view_embed"
+        ]
     )
     return np.asarray(init(jax.random.key(config.seed)), np.float32)
 
@@ -461,7 +463,7 @@ def convert_dinov2(
     if "view_embed" in expected:
         params["view_embed"] = _fresh_view_embed(config)
     check_tree_matches(expected, params, f"the conversion of {name}")
-    if config.model.get("scan_layers", False):
+    if config.model.scan_layers:
         params = stack_layers(params, build_encoder(config.model).segments())
     return params
 

@@ -42,7 +42,7 @@ from nbs_jax.convert.dinov2 import (
     run_dinov2,
 )
 from nbs_jax.errors import InputError
-from nbs_jax.model.nbs import vit_size
+from nbs_jax.model.config import vit_size
 from nbs_jax.model.pos_embed import upsample_grid
 from nbs_jax.model.vit import IMAGENET_MEAN, IMAGENET_STD
 

@@ -132,22 +132,6 @@ class _Tag:
 
 
 @dataclasses.dataclass(frozen=True)
-class Curriculum:
-    """Cap on synthetic disparities: grows linearly from `start` to each source's
-    own max_disp over `steps` training steps (off when start <= 0)."""
-
-    start: float = 0.0
-    steps: int = 0
-
-    def cap(self, step: int, full: float) -> float | None:
-        if self.start <= 0:
-            return None
-        if self.steps <= 0 or step >= self.steps:
-            return full
-        return self.start + (full - self.start) * step / self.steps
-
-
-@dataclasses.dataclass(frozen=True)
 class _Prepare:
     """(position k in this process's stream, (dataset, index)) -> a training sample."""
 
@@ -157,18 +141,10 @@ class _Prepare:
     seed: int
     process_index: int
     process_count: int
-    local_batch: int
-    curriculum: Curriculum
 
     def __call__(self, k: int, token: tuple[int, int]) -> dict[str, np.ndarray]:
         dataset, index = token
-        source = self.sources[dataset]
-        step = k // self.local_batch
-        base = source.source if isinstance(source, SkipBad) else source
-        cap = None
-        if isinstance(base, SyntheticStereo):
-            cap = self.curriculum.cap(step, base.disparity_range[1])
-        sample = base.render(index, max_disp=cap) if cap is not None else source[index]
+        sample = self.sources[dataset][index]
         # Seeded by the position in the *global* stream: independent of how the
         # stream is split over processes and workers.
         position = k * self.process_count + self.process_index
@@ -310,8 +286,6 @@ def build_train_dataset(config, process_index: int = 0, process_count: int = 1):
         seed=int(d.seed),
         process_index=process_index,
         process_count=process_count,
-        local_batch=local_batch,
-        curriculum=Curriculum(float(d.curriculum.max_disp_start), int(d.curriculum.steps)),
     )
     # Batch before leaving the MapDataset: batch k is fixed by the index plan
     # alone, and workers each build whole batches.

@@ -37,9 +37,7 @@ the views (per-channel gain/bias, gamma, sensor noise, sometimes blur) are on
 by default.
 
 Everything is drawn from `np.random.default_rng([seed, index])`, so a sample
-depends only on (seed, index) and the scene parameters; `max_disp` can be
-lowered at render time (`render(index, max_disp=...)`) without changing the
-scene layout, which is what the pipeline's disparity curriculum uses.
+depends only on (seed, index) and the scene parameters.
 """
 
 from __future__ import annotations
@@ -199,14 +197,7 @@ class SyntheticStereo:
         index = int(index)
         if not 0 <= index < self.length:
             raise IndexError(f"synthetic index {index} out of range [0, {self.length})")
-        return self.render(index)
-
-    def render(self, index: int, max_disp: float | None = None) -> dict[str, Any]:
-        """Sample `index`; `max_disp` (if given) caps the disparity range of the
-        same scene (the layout and textures do not change)."""
         lo, hi = self.disparity_range
-        if max_disp is not None:
-            hi = max(min(hi, float(max_disp)), lo + 1.0)
         rng = np.random.default_rng([self.seed, index])
         offset = self.disp_offset
         sample = _render_scene(rng, self.height, self.width + offset, lo, hi, self)

@@ -39,6 +39,7 @@ from nbs_jax.data import io, sizing
 from nbs_jax.errors import ConfigError, InputError
 from nbs_jax.eval.metrics import disparity_to_depth
 from nbs_jax.inference.confidence import LRCheck, lr_consistency, mirrored_pass
+from nbs_jax.model import is_signed
 from nbs_jax.ops.attention import REQUIRED_BACKEND
 
 ApplyFn = Callable[[Any, jax.Array, jax.Array], jax.Array]
@@ -130,7 +131,8 @@ def model_forward(
 ) -> ApplyFn:
     """`(params, left, right) -> disparity` for float (B, H, W, 3) images in [0, 1],
     with the compute dtype and attention kernel overridden for inference."""
-    from nbs_jax.model.nbs import build_model, parse_dtype
+    from nbs_jax.model import build_model
+    from nbs_jax.model.config import parse_dtype
 
     overrides: dict[str, Any] = {}
     if dtype is not None:
@@ -138,12 +140,12 @@ def model_forward(
     if attention is not None:
         overrides["attention"] = attention
     model = build_model(config, **overrides)
-    if model.encoder.attention == "cudnn" and model.encoder.dtype == jnp.float32:
+    c = model.config
+    if c.attention == "cudnn" and c.dtype == jnp.float32:
         raise ConfigError("attention 'cudnn' (FlashAttention) needs --dtype bf16 or fp16")
-    tile = model.decoder.tile_pixels
-    if jax.default_backend() == "cpu" and not 0 < tile <= CPU_TILE_PIXELS:
+    if jax.default_backend() == "cpu" and not 0 < c.decoder_tile_pixels <= CPU_TILE_PIXELS:
         # Same outputs (tests/test_model.py), less host memory.
-        model = model.clone(decoder=model.decoder.clone(tile_pixels=CPU_TILE_PIXELS))
+        model = model.clone(config=c.replace(decoder_tile_pixels=CPU_TILE_PIXELS))
 
     def forward(params, left, right):
         return model.apply({"params": params}, left, right).astype(jnp.float32)
@@ -278,7 +280,7 @@ class Predictor:
         self.resize_mode = resize_mode
         self.config = config
         # A signed model's negative disparities are predictions, not holes.
-        self.signed = config is not None and config.model.decoder.get("output") == "signed"
+        self.signed = config is not None and is_signed(config)
         self.params = jax.device_put(params)
         # With the left-right check every call also runs the mirrored, swapped
         # pair, in the same batch (see confidence.mirrored_pass).

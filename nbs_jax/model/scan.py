@@ -2,14 +2,13 @@
 parameter-shaped tree between the unrolled and the scanned layout.
 
 Unrolled (the default), every encoder layer is its own subtree,
-`encoder/block_NN/...`. Scanned (`model.scan_layers`), the layers are split
-into *segments*; a segment is one `nn.scan` over `repeats` copies of a *unit*
-of `period` consecutive blocks, whose parameters carry a leading `layers`
-axis of length `repeats`:
+`encoder/block_NN/...`. Scanned (`model.scan_layers`), a *segment* of
+consecutive layers is one `nn.scan` over single blocks, whose parameters
+carry a leading `layers` axis of the segment's length:
 
     encoder/blocks_00_23/unit_0/attn/query/kernel   (24, D, H, hd)
 
-is the query kernel of all 24 layers of ViT-L (segment start 0, period 1).
+is the query kernel of all 24 layers of ViT-L.
 
 Where segments go (`scan_segments`): one segment of single blocks over the
 whole depth, so XLA compiles one block, forward and backward, whatever the
@@ -20,7 +19,8 @@ all parameters), and the layers the decoder reads are written into a carried
 buffer of taps (nbs_jax.model.vit._Unit). Cutting the ViT-L stack wherever the
 schedule changed or a tap was read took five segments with three distinct
 bodies, and its train step compiled in 18.1 s against this layout's 9.2 s
-(benchmarks/compile_time.py).
+(benchmarks/compile_time.py). A tree cut into several segments of single
+blocks still converts; units of several blocks are refused (`LayoutError`).
 
 Layout conversion (`stack_layers`, `unstack_layers`, `relayout`) works on any
 pytree that mirrors the params, wherever its encoder dict sits: the params,
@@ -55,28 +55,22 @@ class LayoutError(CheckpointError, ValueError):
 
 _BLOCK = re.compile(r"block_(\d+)")
 _STACK = re.compile(r"blocks_(\d+)_(\d+)")
-_UNIT = re.compile(r"unit_(\d+)")
 
 
 @dataclasses.dataclass(frozen=True)
 class Segment:
-    """Layers [start, stop) as `repeats` scan steps over `period` blocks each."""
+    """Layers [start, start + length), one `nn.scan` step per layer."""
 
     start: int
-    period: int
-    repeats: int
+    length: int
 
     @property
     def stop(self) -> int:
-        return self.start + self.period * self.repeats
+        return self.start + self.length
 
     @property
     def name(self) -> str:
         return f"blocks_{self.start:02d}_{self.stop - 1:02d}"
-
-    def layer(self, repeat: int, position: int) -> int:
-        """The encoder layer at scan step `repeat`, unit position `position`."""
-        return self.start + repeat * self.period + position
 
 
 Layout = tuple[Segment, ...] | None  # None: unrolled
@@ -88,6 +82,7 @@ def block_name(layer: int) -> str:
 
 
 def unit_name(position: int) -> str:
+    """The scanned block's name inside its segment (always `unit_0`)."""
     return f"unit_{position}"
 
 
@@ -97,7 +92,7 @@ def scan_segments(depth: int) -> tuple[Segment, ...]:
     checkpoint from an older cut) still convert, since names spell layouts."""
     if depth < 1:
         raise ConfigError(f"a scanned encoder needs at least one layer, got depth {depth}")
-    return (Segment(0, 1, depth),)
+    return (Segment(0, depth),)
 
 
 # --------------------------------------------------------------------------- layouts
@@ -123,12 +118,12 @@ def _segments_of(encoder: Mapping[str, Any]) -> tuple[Segment, ...]:
     for key, units in encoder.items():
         if (span := segment_span(key)) is None:
             continue
-        first, last = span
-        positions = sorted(int(u.group(1)) for k in units if (u := _UNIT.fullmatch(str(k))))
-        period = len(positions)
-        if positions != list(range(period)) or period == 0 or (last - first + 1) % period:
-            raise LayoutError(f"{key}: units {sorted(units)} do not tile layers {first}-{last}")
-        segments.append(Segment(first, period, (last - first + 1) // period))
+        if sorted(units) != [unit_name(0)]:
+            raise LayoutError(
+                f"{key}: units {sorted(units)}; only scans of single blocks ({unit_name(0)}) "
+                "are a known layout"
+            )
+        segments.append(Segment(span[0], span[1] - span[0] + 1))
     return tuple(sorted(segments, key=lambda s: s.start))
 
 
@@ -161,21 +156,21 @@ def _stack(leaves: Sequence[Any]) -> Any:
     return jnp.stack(leaves)
 
 
-def _take(leaf: Any, repeat: int, repeats: int, where: str) -> Any:
-    """Scan step `repeat` of a stacked leaf."""
+def _take(leaf: Any, step: int, length: int, where: str) -> Any:
+    """Scan step `step` of a stacked leaf."""
     if isinstance(leaf, jax.sharding.Sharding):
         return _stacked_sharding(leaf, stacked=False)
-    if len(leaf.shape) == 0 or leaf.shape[0] != repeats:
-        raise LayoutError(f"{where}: expected a leading layers axis of {repeats}, got {leaf.shape}")
+    if len(leaf.shape) == 0 or leaf.shape[0] != length:
+        raise LayoutError(f"{where}: expected a leading layers axis of {length}, got {leaf.shape}")
     if isinstance(leaf, jax.ShapeDtypeStruct):
         sharding = _stacked_sharding(leaf.sharding, stacked=False)
         return jax.ShapeDtypeStruct(leaf.shape[1:], leaf.dtype, sharding=sharding)
-    return leaf[repeat]
+    return leaf[step]
 
 
 def stack_layers(tree: Any, segments: Sequence[Segment]) -> Any:
     """Unrolled -> scanned: every encoder dict's `block_NN` subtrees become the
-    `blocks_SS_EE/unit_J` stacks of `segments`; everything else is untouched."""
+    `blocks_SS_EE/unit_0` stacks of `segments`; everything else is untouched."""
     depth = segments[-1].stop if segments else 0
 
     def convert(node: Any) -> Any:
@@ -188,13 +183,8 @@ def stack_layers(tree: Any, segments: Sequence[Segment]) -> Any:
             )
         out = {k: v for k, v in node.items() if not _BLOCK.fullmatch(str(k))}
         for seg in segments:
-            out[seg.name] = {
-                unit_name(j): jax.tree.map(
-                    lambda *xs: _stack(xs),
-                    *(node[block_name(seg.layer(r, j))] for r in range(seg.repeats)),
-                )
-                for j in range(seg.period)
-            }
+            blocks = (node[block_name(i)] for i in range(seg.start, seg.stop))
+            out[seg.name] = {unit_name(0): jax.tree.map(lambda *xs: _stack(xs), *blocks)}
         return out
 
     return jax.tree.map(convert, tree, is_leaf=_is_unrolled)
@@ -213,13 +203,11 @@ def unstack_layers(tree: Any, segments: Sequence[Segment] | None = None) -> Any:
             raise LayoutError(f"unstack_layers: the tree is laid out as {found}, not {segments}")
         out = {k: v for k, v in node.items() if not _STACK.fullmatch(str(k))}
         for seg in found:
-            for j in range(seg.period):
-                unit = node[seg.name][unit_name(j)]
-                where = f"{seg.name}/{unit_name(j)}"
-                for r in range(seg.repeats):
-                    out[block_name(seg.layer(r, j))] = jax.tree.map(
-                        lambda x, r=r, n=seg.repeats, w=where: _take(x, r, n, w), unit
-                    )
+            unit, where = node[seg.name][unit_name(0)], f"{seg.name}/{unit_name(0)}"
+            for step in range(seg.length):
+                out[block_name(seg.start + step)] = jax.tree.map(
+                    lambda x, s=step, n=seg.length, w=where: _take(x, s, n, w), unit
+                )
         return out
 
     return jax.tree.map(convert, tree, is_leaf=_is_scanned)

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 from jax.sharding import PartitionSpec
 
 from nbs_jax.errors import ConfigError
-from nbs_jax.ops.attention import AttentionFn
+from nbs_jax.ops.attention import AttentionFn, attend_views
 
 # The logical name of the token axis of the encoder's activations.
 TOKENS = "length"
@@ -63,13 +63,14 @@ def _mesh_shape() -> dict[str, int]:
     return dict(jax.sharding.get_abstract_mesh().shape)
 
 
-def token_shards() -> int:
-    """S, the number of shards of the token axis under the current logical
-    rules and mesh (`jax.set_mesh`); 1 outside a mesh or without a rule."""
-    shape = _mesh_shape()
+def token_shards(mesh: jax.sharding.Mesh | None = None, rules=None) -> int:
+    """S, the number of shards of the token axis: under `mesh` and `rules` when
+    given, else under the logical rules and mesh in force (`jax.set_mesh`);
+    1 outside a mesh or without a rule for 'length'."""
+    shape = dict(mesh.shape) if mesh is not None else _mesh_shape()
     if not shape:
         return 1
-    axes = nn.logical_to_mesh_axes((TOKENS,))[0]
+    axes = nn.logical_to_mesh_axes((TOKENS,), rules)[0]
     size = 1
     for name in _names(axes):
         size *= shape.get(name, 1)
@@ -133,15 +134,10 @@ def attention(
         raise ValueError(f"token axis of {q.shape} is not sharded under {spec}")
 
     def per_device(q, k, v):
-        b, views, nq, h, hd = q.shape
         k, v = (jax.lax.all_gather(t, seq_axes, axis=2, tiled=True)[:, :, :tokens] for t in (k, v))
-        if joint:  # every query of the shard against both views' keys
-            q = q.reshape(b, views * nq, h, hd)
-            k, v = (t.reshape(b, views * tokens, h, hd) for t in (k, v))
-        else:  # each image's queries against that image's keys
-            q = q.reshape(b * views, nq, h, hd)
-            k, v = (t.reshape(b * views, tokens, h, hd) for t in (k, v))
-        return fn(q, k, v).reshape(b, views, nq, h, hd)
+        # A global layer: every query of the shard against both views' keys; a
+        # local one: each image's queries against that image's keys.
+        return attend_views(fn, q, k, v, joint=joint)
 
     # check_vma=False: the implementations' scans start from constant carries
     # that the type check would want marked device-varying; nothing here is

@@ -484,27 +484,43 @@ def pallas_gpu_attention(
     return out[:, :nq]
 
 
+# name -> (function, the config settings it takes). The Pallas kernels keep
+# their libraries' tiles (128; `block_size` is tuned for the pure-JAX loops on
+# CPU), and only "blocked" stores per-block carries for `remat_queries` to drop
+# ("rows" rematerialises every tile).
+_TABLE: dict[str, tuple[Callable[..., jax.Array], tuple[str, ...]]] = {
+    "xla": (xla_attention, ()),
+    "rows": (rows_attention, ("block_size",)),
+    "blocked": (blocked_attention, ("block_size", "remat_queries")),
+    "auto": (auto_attention, ("block_size",)),
+    "fused_cpu": (fused_cpu_attention, ("block_size",)),
+    "cudnn": (cudnn_attention, ()),
+    "pallas_tpu": (pallas_tpu_attention, ()),
+    "pallas_gpu": (pallas_gpu_attention, ()),
+}
+assert tuple(_TABLE) == IMPLEMENTATIONS
+
+
 def get_attention(name: str, block_size: int = 256, remat_queries: bool = False) -> AttentionFn:
-    """The implementation `name`; `remat_queries` applies to "blocked" only (the
-    others store no per-block carries: "rows" rematerialises every tile)."""
-    if name == "xla":
-        return xla_attention
-    if name == "rows":
-        return functools.partial(rows_attention, block_size=block_size)
-    if name == "blocked":
-        return functools.partial(
-            blocked_attention, block_size=block_size, remat_queries=remat_queries
-        )
-    if name == "auto":
-        return functools.partial(auto_attention, block_size=block_size)
-    if name == "fused_cpu":
-        return functools.partial(fused_cpu_attention, block_size=block_size)
-    if name == "cudnn":
-        return cudnn_attention
-    # The Pallas kernels keep their libraries' tiles (128; `block_size` is
-    # tuned for the pure-JAX loops on CPU).
-    if name == "pallas_tpu":
-        return pallas_tpu_attention
-    if name == "pallas_gpu":
-        return pallas_gpu_attention
-    raise ConfigError(f"model.attention must be one of {IMPLEMENTATIONS}, got {name!r}")
+    """The implementation `name`, with the settings it takes."""
+    if name not in _TABLE:
+        raise ConfigError(f"model.attention must be one of {IMPLEMENTATIONS}, got {name!r}")
+    fn, takes = _TABLE[name]
+    settings = {"block_size": block_size, "remat_queries": remat_queries}
+    return functools.partial(fn, **{k: settings[k] for k in takes}) if takes else fn
+
+
+def fold_views(x: jax.Array, joint: bool) -> jax.Array:
+    """(B, V, N, ...) -> the layout of a scope: views folded into the sequence,
+    (B, V N, ...), for a global (`joint`) layer, or into the batch, (B V, N, ...),
+    for a local one."""
+    b, views, n, *rest = x.shape
+    return x.reshape((b, views * n, *rest) if joint else (b * views, n, *rest))
+
+
+def attend_views(
+    attend: AttentionFn, q: jax.Array, k: jax.Array, v: jax.Array, *, joint: bool
+) -> jax.Array:
+    """`attend` on (B, V, N, H, hd) q and (B, V, M, H, hd) k, v in the scope
+    `joint` chooses; returns q's shape."""
+    return attend(*(fold_views(t, joint) for t in (q, k, v))).reshape(q.shape)

@@ -6,7 +6,7 @@ Every save holds, per step directory (the layout of `nbs_jax.checkpoint`):
     opt_state  the optimizer state (sharded save)
     data       the grain iterator state of every process (grain's handler)
     config     the full config (JSON)
-    meta       step, rng key data, mesh shape, process count, time (JSON)
+    meta       step, mesh shape, process count, time (JSON)
 
 Saves are asynchronous (`checkpoint.async_save`): the arrays are copied off
 the devices, then written in the background while training goes on; the
@@ -86,7 +86,6 @@ class TrainCheckpointer:
         meta = {
             **meta,
             "step": step,
-            "rng": [int(v) for v in _host_scalar_data(state.rng).ravel()],
             "time": time.time(),
             "process_count": jax.process_count(),
         }
@@ -161,7 +160,6 @@ class TrainCheckpointer:
             step=_replicated(np.asarray(meta["step"], np.int32), replicated),
             params=params,
             opt_state=opt_state,
-            rng=_replicated(np.asarray(meta["rng"], np.uint32), replicated),
         )
         return state, meta
 

@@ -29,14 +29,14 @@ from nbs_jax.config import ConfigDict, save_config
 from nbs_jax.data.pipeline import build_train_iterator, to_global_batch
 from nbs_jax.errors import NbsError
 from nbs_jax.eval.periodic import Evaluator
-from nbs_jax.model import build_model
+from nbs_jax.model import abstract_params, build_model
 from nbs_jax.optim import build_optimizer
 from nbs_jax.train import init_from as init_from_lib
 from nbs_jax.train import mesh as mesh_lib
 from nbs_jax.train import partitioning
 from nbs_jax.train.checkpointer import TrainCheckpointer
 from nbs_jax.train.preemption import PreemptionWatcher
-from nbs_jax.train.state import TrainState, abstract_params, create_train_state, state_shardings
+from nbs_jax.train.state import TrainState, create_train_state, state_shardings
 from nbs_jax.train.step import make_train_step
 from nbs_jax.train.writers import MetricWriter
 
@@ -120,7 +120,7 @@ def train(config: ConfigDict, workdir: str | Path) -> TrainState:
     model = build_model(config)
 
     # Shapes first: nothing is allocated until the state is born sharded.
-    tx, schedules = build_optimizer(config, abstract_params(model, config))
+    tx, schedules = build_optimizer(config, abstract_params(config, model))
     abstract, shardings = state_shardings(model, config, tx, mesh, rules)
 
     # Processes that hold the same batch rows (a sequence or tensor axis over

@@ -33,8 +33,6 @@ from nbs_jax.config import ConfigDict
 from nbs_jax.errors import ConfigError
 
 MESH_AXES = ("data", "fsdp", "sequence", "tensor")
-# Configs saved before an axis existed lack its keys; such an axis has size 1.
-_DEFAULT_SIZE = 1
 
 
 def _resolve(sizes: Sequence[int], total: int, keys: Sequence[str], what: str) -> tuple[int, ...]:
@@ -80,7 +78,7 @@ def mesh_shape(
     """(ICI shape, DCN shape) over MESH_AXES for `devices` (default: all)."""
     devices = list(jax.devices() if devices is None else devices)
     dcn_keys = [f"mesh.dcn_{a}" for a in MESH_AXES]
-    dcn_config = [mesh_config.get(f"dcn_{a}", _DEFAULT_SIZE) for a in MESH_AXES]
+    dcn_config = [mesh_config[f"dcn_{a}"] for a in MESH_AXES]
     if all(s == 1 for s in dcn_config):
         dcn = (1,) * len(MESH_AXES)
     else:
@@ -88,7 +86,7 @@ def mesh_shape(
         dcn = _resolve(dcn_config, granules, dcn_keys, "slices/processes")
     per_granule = len(devices) // math.prod(dcn)
     ici_keys = [f"mesh.{a}" for a in MESH_AXES]
-    ici_config = [mesh_config.get(a, _DEFAULT_SIZE) for a in MESH_AXES]
+    ici_config = [mesh_config[a] for a in MESH_AXES]
     ici = _resolve(ici_config, per_granule, ici_keys, "devices per slice")
     return ici, dcn
 

@@ -224,8 +224,3 @@ def process_batch_slice(mesh: Mesh, rules: Rules, global_batch: int) -> tuple[in
             "the batch; put the DCN axes on data or fsdp"
         )
     return slices.index(frozenset(rows[jax.process_index()])), len(slices)
-
-
-def token_shards(mesh: Mesh, rules: Rules) -> int:
-    """Number of ways the encoder's token axis ('length') is split (sequence parallelism)."""
-    return _axis_size(mesh, nn.logical_to_mesh_axes(("length",), rules)[0])

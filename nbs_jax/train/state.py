@@ -20,7 +20,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from nbs_jax.config import ConfigDict
-from nbs_jax.model import NBS, dummy_inputs
+from nbs_jax.model import NBS, dummy_inputs, param_logical_axes
 from nbs_jax.optim import opt_state_logical_axes
 from nbs_jax.train import distributed, partitioning
 
@@ -30,39 +30,20 @@ class TrainState:
     step: jax.Array  # int32 scalar: optimizer steps taken
     params: Any
     opt_state: Any
-    rng: jax.Array  # uint32 raw key data; folded with `step` in every train step
 
 
-def seed_key(seed: int) -> jax.Array:
-    """The raw (uint32) key data of `seed`, which checkpoints store as is."""
-    return jax.random.key_data(jax.random.key(seed))
+def _init_key(seed: int) -> jax.Array:
+    # The first half of the seed's split, as since the first checkpoints, so
+    # that a seed gives the same initial parameters as before.
+    return jax.random.split(jax.random.key(seed))[0]
 
 
-def _split(rng: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(key for parameter init, raw key data of the training rng)."""
-    init_key, train_key = jax.random.split(jax.random.wrap_key_data(rng))
-    return init_key, jax.random.key_data(train_key)
-
-
-def _init_params(model: NBS, config: ConfigDict, rng: jax.Array) -> Any:
+def _init_params(model: NBS, config: ConfigDict, key: jax.Array) -> Any:
     # Parameter shapes do not depend on the input size (the PE grid is fixed),
     # so the smallest legal input keeps tracing cheap; jit drops the forward anyway.
-    p = model.encoder.patch_size
+    p = model.config.patch_size
     left, right = dummy_inputs(config, resolution=(p, p))
-    return model.init(rng, left, right)["params"]
-
-
-def abstract_params(model: NBS, config: ConfigDict) -> Any:
-    """Parameter ShapeDtypeStructs (unboxed), without allocating anything."""
-    return jax.eval_shape(
-        lambda r: nn.unbox(_init_params(model, config, _split(r)[0])), seed_key(0)
-    )
-
-
-def param_logical_axes(model: NBS, config: ConfigDict) -> Any:
-    """PartitionSpecs of logical axis names, a tree like the params."""
-    boxed = jax.eval_shape(lambda r: _init_params(model, config, _split(r)[0]), seed_key(0))
-    return nn.get_partition_spec(boxed)
+    return nn.unbox(model.init(key, left, right)["params"])
 
 
 def state_shardings(
@@ -73,14 +54,13 @@ def state_shardings(
     rules: partitioning.Rules,
 ) -> tuple[TrainState, TrainState]:
     """(abstract state of ShapeDtypeStructs, state of NamedShardings)."""
-    logical = param_logical_axes(model, config)
+    logical = param_logical_axes(config, model)
 
-    def init(rng):
-        init_key, train_rng = _split(rng)
-        params = nn.unbox(_init_params(model, config, init_key))
-        return TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), train_rng)
+    def init(key):
+        params = _init_params(model, config, key)
+        return TrainState(jnp.zeros((), jnp.int32), params, tx.init(params))
 
-    abstract = jax.eval_shape(init, seed_key(0))
+    abstract = jax.eval_shape(init, _init_key(0))
     min_size = config.mesh.fsdp_min_size
     replicated = NamedSharding(mesh, PartitionSpec())
     shardings = TrainState(
@@ -93,7 +73,6 @@ def state_shardings(
             rules,
             min_size,
         ),
-        rng=replicated,
     )
     return abstract, shardings
 
@@ -116,13 +95,12 @@ def create_train_state(
     """A fresh state, born sharded. `merge(params, loaded)` (init_from) replaces
     parts of the fresh parameters with `loaded` ones before the optimizer state
     is initialised, inside the same jitted computation."""
-    rng = seed_key(config.seed)
 
-    def init(rng, loaded):
-        init_key, train_rng = _split(rng)
-        params = nn.unbox(_init_params(model, config, init_key))
+    def init(key, loaded):
+        params = _init_params(model, config, key)
         if merge is not None:
             params = merge(params, loaded)
-        return TrainState(jnp.zeros((), jnp.int32), params, tx.init(params), train_rng)
+        return TrainState(jnp.zeros((), jnp.int32), params, tx.init(params))
 
-    return distributed.in_step(jax.jit(init, out_shardings=shardings))(rng, loaded)
+    init = jax.jit(init, out_shardings=shardings)
+    return distributed.in_step(init)(_init_key(config.seed), loaded)

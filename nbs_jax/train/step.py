@@ -1,6 +1,6 @@
 """The jitted train step (and the eval step that shares its layout).
 
-One step: the rng is folded with the step number, the batch is split into
+One step: the batch is split into
 `train.microbatches` microbatches whose gradients a `lax.scan` sums in fp32
 (gradient accumulation), the optimizer updates the fp32 master parameters,
 and the old state's buffers are donated to the new one. Mixed precision is
@@ -79,24 +79,21 @@ def _gt_mean(batch: Batch, signed: bool = False) -> jax.Array:
 
 
 def make_loss_fn(model: NBS, config: ConfigDict) -> Callable[..., tuple[jax.Array, Metrics]]:
-    """`loss_fn(params, batch, rng, step) -> (loss, terms)`: the paper's loss, plus
+    """`loss_fn(params, batch, step) -> (loss, terms)`: the paper's loss, plus
     the attention auxiliary loss (`loss.attention_aux`, a from-scratch training
     aid, nbs_jax.routing) when its weight is > 0."""
     aux = config.loss.attention_aux
     use_aux = float(aux.weight) > 0
-    signed = model.decoder.output == "signed"  # supervise negative gt too
+    signed = model.config.signed  # supervise negative gt too
     if use_aux:
         model = routing.capturing(model)
 
-    def loss_fn(
-        params: Any, batch: Batch, rng: jax.Array, step: jax.Array
-    ) -> tuple[jax.Array, Metrics]:
+    def loss_fn(params: Any, batch: Batch, step: jax.Array) -> tuple[jax.Array, Metrics]:
         left, right = as_images(batch["left"]), as_images(batch["right"])
         out = model.apply(
             {"params": params},
             left,
             right,
-            rngs={"dropout": rng},
             mutable=["intermediates"] if use_aux else False,
         )
         pred, state = out if use_aux else (out, None)
@@ -105,13 +102,11 @@ def make_loss_fn(model: NBS, config: ConfigDict) -> Callable[..., tuple[jax.Arra
         )
         terms["gt_disparity_mean"] = _gt_mean(batch, signed)
         if use_aux:
-            prefix = 1 + model.encoder.num_registers
+            c = model.config
             ce = jnp.mean(jnp.stack([
                 routing.attention_aux_loss(qk, batch["disparity"], batch["valid"],
-                                           model.encoder.patch_size, prefix, aux.head)
-                for qk in routing.captured_qk(
-                    state["intermediates"], model.encoder.global_layers
-                ).values()
+                                           c.patch_size, c.prefix, aux.head)
+                for qk in routing.captured_qk(state["intermediates"], c.global_layers).values()
             ]))  # fmt: skip
             weight = routing.aux_weight(aux, step)
             loss = loss + weight * ce
@@ -136,17 +131,16 @@ def _microbatches(batch: Batch, k: int, mesh: Mesh, rules: partitioning.Rules) -
     return {key: split(batch[key]) for key in TRAIN_KEYS}
 
 
-def _grads(loss_fn, params, batch, rng, step, k, mesh, rules, param_shardings):
+def _grads(loss_fn, params, batch, step, k, mesh, rules, param_shardings):
     """Mean loss terms and mean gradients over k microbatches."""
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
     if k == 1:
-        (_, terms), grads = grad_fn(params, batch, rng, step)
+        (_, terms), grads = grad_fn(params, batch, step)
         return terms, grads
 
     def body(carry, xs):
         grad_sum, term_sum = carry
-        i, micro = xs
-        (_, terms), grads = grad_fn(params, micro, jax.random.fold_in(rng, i), step)
+        (_, terms), grads = grad_fn(params, micro, step)
         grads = jax.tree.map(lambda g: g.astype(jnp.float32), grads)
         return (
             jax.tree.map(jnp.add, grad_sum, grads),
@@ -158,9 +152,9 @@ def _grads(loss_fn, params, batch, rng, step, k, mesh, rules, param_shardings):
     zeros = jax.lax.with_sharding_constraint(
         jax.tree.map(lambda p: jnp.zeros(p.shape, jnp.float32), params), param_shardings
     )
-    _, term_shapes = jax.eval_shape(loss_fn, params, jax.tree.map(lambda x: x[0], micro), rng, step)
+    _, term_shapes = jax.eval_shape(loss_fn, params, jax.tree.map(lambda x: x[0], micro), step)
     term_zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), term_shapes)
-    (grad_sum, term_sum), _ = jax.lax.scan(body, (zeros, term_zeros), (jnp.arange(k), micro))
+    (grad_sum, term_sum), _ = jax.lax.scan(body, (zeros, term_zeros), micro)
     scale = 1.0 / k
     return jax.tree.map(lambda t: t * scale, term_sum), jax.tree.map(lambda g: g * scale, grad_sum)
 
@@ -182,14 +176,13 @@ def make_train_step(
     """
     k = config.train.microbatches
     check_batch_layout(config, partitioning.batch_shards(mesh, rules))
-    check_sequence_layout(config, partitioning.token_shards(mesh, rules))
+    check_sequence_layout(config, sequence_parallel.token_shards(mesh, rules))
     loss_fn = make_loss_fn(model, config)
 
     def step(state: TrainState, batch: Batch) -> tuple[TrainState, Metrics]:
-        rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
         with nn.logical_axis_rules(rules):
             terms, grads = _grads(
-                loss_fn, state.params, batch, rng, state.step, k, mesh, rules, shardings.params
+                loss_fn, state.params, batch, state.step, k, mesh, rules, shardings.params
             )
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
@@ -240,7 +233,7 @@ def make_eval_step(
             batch["disparity"],
             batch["valid"],
             batch.get("nocc"),
-            signed=model.decoder.output == "signed",
+            signed=model.config.signed,
         )
 
     batch_sh = partitioning.batch_sharding(mesh, rules)
