@@ -188,7 +188,7 @@ def _harvest(model, params, left, right) -> tuple[list[Call], list[tuple]]:
     import flax.linen as nn
     import jax
 
-    from nbs_jax.model import vit
+    from nbs_jax.model import attention
 
     calls: list[Call] = []
     attention_shapes: list[tuple] = []
@@ -200,7 +200,7 @@ def _harvest(model, params, left, right) -> tuple[list[Call], list[tuple]]:
             )
         return next_fun(*args, **kwargs)
 
-    real = vit.get_attention
+    real = attention.get_attention
 
     def recording(name, *args, **kwargs):
         fn = real(name, *args, **kwargs)
@@ -211,10 +211,10 @@ def _harvest(model, params, left, right) -> tuple[list[Call], list[tuple]]:
 
         return record
 
-    with mock.patch.object(vit, "get_attention", recording), nn.intercept_methods(interceptor):
+    with mock.patch.object(attention, "get_attention", recording), nn.intercept_methods(interceptor):
         jax.eval_shape(lambda p, a, b: model.apply({"params": p}, a, b), params, left, right)
     if not attention_shapes:
-        raise RuntimeError("nbs_jax.model.vit no longer calls get_attention; update the breakdown")
+        raise RuntimeError("nbs_jax.model.attention no longer calls get_attention; update the breakdown")
     return calls, attention_shapes
 
 
@@ -247,7 +247,7 @@ def _attention_core_as_sum() -> Iterator[list[int]]:
     k projections alive (a core returning v alone would let XLA drop them)."""
     from unittest import mock
 
-    from nbs_jax.model import vit
+    from nbs_jax.model import attention
 
     used = [0]
 
@@ -258,7 +258,7 @@ def _attention_core_as_sum() -> Iterator[list[int]]:
 
         return core
 
-    with mock.patch.object(vit, "get_attention", stub):
+    with mock.patch.object(attention, "get_attention", stub):
         yield used
 
 

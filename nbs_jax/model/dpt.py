@@ -19,24 +19,26 @@ channels: at 3840x2160 one such map is 2.6-4 GiB in fp32, and they held most
 of the forward's peak. Past `tile_pixels` output pixels that tail is computed
 in strips of `tile_rows` rows (two loops: the 8x map, then the output),
 each with the one-row halo its 3x3 convolution needs, so only the 8x map at
-128 channels is ever whole. The arithmetic of every pixel is the one of the
+128 channels is ever whole. The strips call the untiled path's modules: a
+3x3 convolution runs on the strip and its halo (`tile_rows` + 2 rows) and the
+strip's rows are kept. The arithmetic of every pixel is the one of the
 untiled path (equal outputs in tests/test_model.py); below the threshold the
 untiled graph runs, unchanged.
 
 `remat` (`model.decoder.remat`, off by default) rematerialises each fusion
 block and the untiled head, or each strip of the tiled tail, under
-`jax.checkpoint`: the backward pass keeps their inputs only and recomputes
-the full-resolution maps in between. The parameters, outputs and gradients
-are those of the plain decoder. XLA:CPU drops remat's barriers outside
-loops, so for the untiled decoder it saves nothing there (the ViT-L
-1932x1330 train step's peak rises 21.8 -> 23.1 GiB; not measured on
-backends that keep them); the strips are loop bodies, whose remat holds.
+`nn.checkpoint` (jax.checkpoint lifted over the modules): the backward pass
+keeps their inputs only and recomputes the full-resolution maps in between.
+The parameters, outputs and gradients are those of the plain decoder.
+XLA:CPU drops remat's barriers outside loops, so for the untiled decoder it
+saves nothing there (the ViT-L 1932x1330 train step's peak rises 21.8 -> 23.1
+GiB; not measured on backends that keep them); the strips are loop bodies,
+whose remat holds.
 """
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import flax.linen as nn
 import jax
@@ -47,8 +49,22 @@ from nbs_jax.errors import ConfigError
 
 OUTPUTS = ("positive", "signed")
 
+_KERNEL_AXES = (None, None, "conv_in", "conv_out")
 
-def _conv(features: int, kernel: int, dtype, name: str, stride: int = 1, bias: bool = True):
+
+def _conv(
+    features: int,
+    kernel: int,
+    dtype,
+    name: str | None = None,
+    stride: int = 1,
+    bias: bool = True,
+    kernel_init=None,  # lecun_normal
+    bias_init=nn.initializers.zeros,
+):
+    """A square convolution with 'same' padding (unnamed inside `setup`, which
+    names it after its attribute)."""
+    kernel_init = kernel_init or nn.initializers.lecun_normal()
     pad = (kernel - 1) // 2
     return nn.Conv(
         features,
@@ -57,11 +73,21 @@ def _conv(features: int, kernel: int, dtype, name: str, stride: int = 1, bias: b
         padding=((pad, pad), (pad, pad)),
         use_bias=bias,
         dtype=dtype,
-        kernel_init=nn.with_logical_partitioning(
-            nn.initializers.lecun_normal(), (None, None, "conv_in", "conv_out")
-        ),
-        bias_init=nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)),
+        kernel_init=nn.with_logical_partitioning(kernel_init, _KERNEL_AXES),
+        bias_init=nn.with_logical_partitioning(bias_init, ("conv_out",)),
         name=name,
+    )
+
+
+def _conv_transpose(features: int, stride: int, dtype):
+    """x`stride` upsampling by a transposed convolution."""
+    return nn.ConvTranspose(
+        features,
+        (stride, stride),
+        strides=(stride, stride),
+        dtype=dtype,
+        kernel_init=nn.with_logical_partitioning(nn.initializers.lecun_normal(), _KERNEL_AXES),
+        bias_init=nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)),
     )
 
 
@@ -108,40 +134,24 @@ def _resize_rows(x: jax.Array, rows: jax.Array, size: tuple[int, int]) -> jax.Ar
     return jnp.where(inside[None, :, None, None], y, jnp.zeros((), y.dtype))
 
 
-def _conv_with(params: dict, x: jax.Array, dtype, pad_rows: bool = True) -> jax.Array:
-    """`nn.Conv`'s computation with given params (stride 1, odd square kernel,
-    'same' padding; the row padding left out when `pad_rows` is False)."""
-    kernel = params["kernel"]
-    pad = (kernel.shape[0] - 1) // 2
-    x, kernel, bias = x.astype(dtype), kernel.astype(dtype), params["bias"].astype(dtype)
-    y = jax.lax.conv_general_dilated(
-        x,
-        kernel,
-        (1, 1),
-        ((pad, pad) if pad_rows else (0, 0), (pad, pad)),
-        lhs_dilation=(1, 1),
-        rhs_dilation=(1, 1),
-        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-    )
-    return y + bias.reshape(1, 1, 1, -1)
-
-
-def _head(params: dict, path: jax.Array, out_hw: tuple[int, int], dtype) -> jax.Array:
-    """The untiled head of `DPT` as a function of its parameters (head_conv1-3),
-    the same arithmetic: path (B, h4, w4, F) -> normalised (B, H, W) in (0, 1)."""
-    x = _conv_with(params["head_conv1"], path, dtype)
-    x = _resize(x, out_hw)
-    x = nn.relu(_conv_with(params["head_conv2"], x, dtype))
-    x = _conv_with(params["head_conv3"], x, dtype)
-    return jax.nn.sigmoid(x[..., 0].astype(jnp.float32))
-
-
-def _strips(fn, n_rows: int, strip: int, remat: bool = False) -> jax.Array:
-    """fn(first_row) -> (B, strip, ...) over ceil(n_rows / strip) strips, one at
-    a time, joined on axis 1 and cut to n_rows. With `remat`, each strip is
-    rematerialised in the backward pass: the loop then stores no strip's
+def _strips(
+    fn: Callable[[nn.Module, jax.Array], jax.Array],
+    mdl: nn.Module,
+    n_rows: int,
+    strip: int,
+    remat: bool = False,
+) -> jax.Array:
+    """fn(mdl, first_row) -> (B, strip, ...) over ceil(n_rows / strip) strips,
+    one at a time, joined on axis 1 and cut to n_rows. With `remat`, each strip
+    is rematerialised in the backward pass: the loop then stores no strip's
     intermediates (without it, it stores them for every strip, as much as the
     untiled tail).
+
+    `fn` calls `mdl`'s submodules, so the loop and the remat are Flax's lifted
+    transforms, the parameters broadcast into the loop: a `nn.scan` over the
+    strips' indices, as `jax.lax.fori_loop` with static bounds is a scan (which
+    keeps it reverse-differentiable). The first strip runs before the loop,
+    and creates the parameters at init, which a lifted loop cannot.
 
     The loop writes into a buffer made of the first strip repeated, not a
     `lax.map`'s zero-initialised stack: XLA:CPU's scheduler hoists such a
@@ -150,15 +160,20 @@ def _strips(fn, n_rows: int, strip: int, remat: bool = False) -> jax.Array:
     """
     n = -(-n_rows // strip)
     if remat:
-        fn = jax.checkpoint(fn)
-    first = fn(jnp.int32(0))
-    out = jnp.concatenate([first] * n, axis=1) if n > 1 else first
+        fn = nn.checkpoint(fn)
+    first = fn(mdl, jnp.int32(0))
+    if n == 1:
+        return first[:, :n_rows]
 
-    def body(i, out):
+    def body(mdl, carry, _):
+        i, out = carry
         start = i * strip
-        return jax.lax.dynamic_update_slice_in_dim(out, fn(start), start, axis=1)
+        out = jax.lax.dynamic_update_slice_in_dim(out, fn(mdl, start), start, axis=1)
+        return (i + 1, out), None
 
-    return jax.lax.fori_loop(1, n, body, out)[:, :n_rows]
+    loop = nn.scan(body, variable_broadcast="params", split_rngs={"params": False}, length=n - 1)
+    (_, out), _ = loop(mdl, (jnp.int32(1), jnp.concatenate([first] * n, axis=1)), None)
+    return out[:, :n_rows]
 
 
 class ResidualConvUnit(nn.Module):
@@ -176,7 +191,12 @@ class FusionBlock(nn.Module):
     features: int
     dtype: jnp.dtype = jnp.float32
 
-    @nn.compact
+    def setup(self):
+        # fusion_3 has no skip: its res1 is never called and has no parameters.
+        self.res1 = ResidualConvUnit(self.features, self.dtype)
+        self.res2 = ResidualConvUnit(self.features, self.dtype)
+        self.out_conv = _conv(self.features, 1, self.dtype)
+
     def __call__(
         self,
         x: jax.Array,
@@ -187,12 +207,11 @@ class FusionBlock(nn.Module):
         """`upsample=False` stops before the resize and `out_conv` (the tiled
         tail does them strip by strip)."""
         if skip is not None:
-            x = x + ResidualConvUnit(self.features, self.dtype, name="res1")(skip)
-        x = ResidualConvUnit(self.features, self.dtype, name="res2")(x)
+            x = x + self.res1(skip)
+        x = self.res2(x)
         if not upsample:
             return x
-        x = _resize(x, size)
-        return _conv(self.features, 1, self.dtype, "out_conv")(x)
+        return self.out_conv(_resize(x, size))
 
 
 class DPT(nn.Module):
@@ -202,121 +221,112 @@ class DPT(nn.Module):
     init_disparity: float = 0.05
     output: str = "positive"  # one of OUTPUTS
     negative_range: float = 0.25  # a of "signed"
-    # Output pixels above which the full-resolution tail runs in strips of
-    # `tile_rows` rows (see the module docstring); 0: never.
-    tile_pixels: int = 0
+    # Output pixels (H * W) above which the full-resolution tail runs in strips
+    # of `tile_rows` rows (see the module docstring); 0: never. 2048^2, as
+    # model.decoder.tile_pixels.
+    tile_pixels: int = 4_194_304
     tile_rows: int = 128
     remat: bool = False  # rematerialise the fusion blocks and the head (docstring)
     dtype: jnp.dtype = jnp.float32
+
+    def setup(self):
+        if self.output not in OUTPUTS:
+            raise ConfigError(f"model.decoder.output must be one of {OUTPUTS}, got {self.output!r}")
+        dtype = self.dtype
+        # Lists and dicts of submodules are named `project_0`, ..., `resize_3`.
+        self.project = [_conv(ch, 1, dtype) for ch in self.out_channels]
+        # x4 and x2 upsampling by transposed convolution, x0.5 by a strided one.
+        ch = self.out_channels
+        self.resize = {
+            0: _conv_transpose(ch[0], 4, dtype),
+            1: _conv_transpose(ch[1], 2, dtype),
+            3: _conv(ch[3], 3, dtype, stride=2),
+        }
+        self.layer_rn = [_conv(self.features, 3, dtype, bias=False) for _ in self.out_channels]
+        # nn.remat keeps each block's name, hence the parameter tree; size and
+        # upsample (arguments 3 and 4, self counted) are static.
+        fusion = nn.remat(FusionBlock, static_argnums=(3, 4)) if self.remat else FusionBlock
+        self.fusion = [fusion(self.features, dtype) for _ in range(4)]
+        # The head, after fusion_0: head_conv1, the resize to the output's size,
+        # then `_disparity`.
+        self.head_conv1 = _conv(self.features // 2, 3, dtype)
+        self.head_conv2 = _conv(32, 3, dtype)
+        # Start near `init_disparity` * W: sigmoid(0) * W = W/2 would be a poor start.
+        # Signed: (1 + a) s - a = init at s = (init + a) / (1 + a); with a = 0
+        # this is init itself, so "positive" keeps the paper's bias exactly.
+        a = self._signed_range()
+        start = (self.init_disparity + a) / (1 + a)
+        logit = float(np.log(start / (1 - start)))
+        self.head_conv3 = _conv(
+            1,
+            1,
+            dtype,
+            kernel_init=nn.initializers.normal(1e-3),
+            bias_init=nn.initializers.constant(logit),
+        )
 
     def _signed_range(self) -> float:
         """a: the normalised output lies in (-a, 1); 0 for "positive"."""
         return float(self.negative_range) if self.output == "signed" else 0.0
 
-    @nn.compact
     def __call__(self, tokens: Sequence[jax.Array], grid: tuple[int, int]) -> jax.Array:
         """tokens: four (B, h*w, D) patch-token maps. Returns normalised disparity
         (B, h*p, w*p) in (0, 1) ("positive") or (-a, 1) ("signed"), in float32."""
-        if self.output not in OUTPUTS:
-            raise ConfigError(f"model.decoder.output must be one of {OUTPUTS}, got {self.output!r}")
         h, w = grid
         feats = []
-        for i, (t, ch) in enumerate(zip(tokens, self.out_channels, strict=True)):
-            x = t.reshape(t.shape[0], h, w, t.shape[-1])
-            x = _conv(ch, 1, self.dtype, f"project_{i}")(x)
-            if i < 2:  # x4 and x2 upsampling by transposed convolution
-                s = 4 if i == 0 else 2
-                x = nn.ConvTranspose(
-                    ch,
-                    (s, s),
-                    strides=(s, s),
-                    dtype=self.dtype,
-                    kernel_init=nn.with_logical_partitioning(
-                        nn.initializers.lecun_normal(), (None, None, "conv_in", "conv_out")
-                    ),
-                    bias_init=nn.with_logical_partitioning(nn.initializers.zeros, ("conv_out",)),
-                    name=f"resize_{i}",
-                )(x)
-            elif i == 3:
-                x = _conv(ch, 3, self.dtype, f"resize_{i}", stride=2)(x)
-            feats.append(_conv(self.features, 3, self.dtype, f"layer_rn_{i}", bias=False)(x))
+        for i, (t, project) in enumerate(zip(tokens, self.project, strict=True)):
+            x = project(t.reshape(t.shape[0], h, w, t.shape[-1]))
+            if i in self.resize:
+                x = self.resize[i](x)
+            feats.append(self.layer_rn[i](x))
 
         sizes = [tuple(f.shape[1:3]) for f in feats]
-        # nn.remat keeps each block's name, hence the parameter tree; size and
-        # upsample (arguments 3 and 4, self counted) are static.
-        fusion = nn.remat(FusionBlock, static_argnums=(3, 4)) if self.remat else FusionBlock
-        path = fusion(self.features, self.dtype, name="fusion_3")(feats[3], None, sizes[2], True)
-        path = fusion(self.features, self.dtype, name="fusion_2")(path, feats[2], sizes[1], True)
-        path = fusion(self.features, self.dtype, name="fusion_1")(path, feats[1], sizes[0], True)
+        path = self.fusion[3](feats[3], None, sizes[2], True)
+        path = self.fusion[2](path, feats[2], sizes[1], True)
+        path = self.fusion[1](path, feats[1], sizes[0], True)
         size0 = (2 * sizes[0][0], 2 * sizes[0][1])
         out_hw = (h * self.patch_size, w * self.patch_size)
-        a = self._signed_range()
-        fusion_0 = fusion(self.features, self.dtype, name="fusion_0")
-        if self._tiled(out_hw):
-            x = fusion_0(path, feats[0], size0, False)
+        if 0 < self.tile_pixels < out_hw[0] * out_hw[1]:
+            x = self.fusion[0](path, feats[0], size0, False)
             normalised = self._tiled_tail(x, size0, out_hw)
-        elif self.remat and not self.is_initializing():
-            # Init builds the plain head below, which creates its parameters.
-            path = fusion_0(path, feats[0], size0, True)
-            params = nn.unbox(self.variables["params"])
-            head = {f"head_conv{i}": params[f"head_conv{i}"] for i in (1, 2, 3)}
-            tail = jax.checkpoint(functools.partial(_head, out_hw=out_hw, dtype=self.dtype))
-            normalised = tail(head, path)
         else:
-            path = fusion_0(path, feats[0], size0, True)
-            x = _conv(self.features // 2, 3, self.dtype, "head_conv1")(path)
-            x = _resize(x, out_hw)
-            x = nn.relu(_conv(32, 3, self.dtype, "head_conv2")(x))
-            # Start near `init_disparity` * W: sigmoid(0) * W = W/2 would be a poor start.
-            # Signed: (1 + a) s - a = init at s = (init + a) / (1 + a); with a = 0
-            # this is init itself, so "positive" keeps the paper's bias exactly.
-            start = (self.init_disparity + a) / (1 + a)
-            logit = float(np.log(start / (1 - start)))
-            x = nn.Conv(
-                1,
-                (1, 1),
-                dtype=self.dtype,
-                kernel_init=nn.with_logical_partitioning(
-                    nn.initializers.normal(1e-3), (None, None, "conv_in", "conv_out")
-                ),
-                bias_init=nn.with_logical_partitioning(
-                    nn.initializers.constant(logit), ("conv_out",)
-                ),
-                name="head_conv3",
-            )(x)
-            normalised = jax.nn.sigmoid(x[..., 0].astype(jnp.float32))
+            path = self.fusion[0](path, feats[0], size0, True)
+
+            def head(mdl: DPT, path: jax.Array) -> jax.Array:
+                return mdl._disparity(_resize(mdl.head_conv1(path), out_hw))
+
+            normalised = (nn.checkpoint(head) if self.remat else head)(self, path)
         if self.output == "signed":
+            a = self._signed_range()
             normalised = (1 + a) * normalised - a
         return normalised
 
-    def _tiled(self, out_hw: tuple[int, int]) -> bool:
-        # Init always builds the untiled graph, which creates every parameter.
-        big = 0 < self.tile_pixels < out_hw[0] * out_hw[1]
-        return big and not self.is_initializing()
+    def _disparity(self, x: jax.Array) -> jax.Array:
+        """The head after the resize: head_conv1's output at the output's size
+        (B, rows, W, F/2) -> normalised disparity (B, rows, W) in (0, 1)."""
+        x = nn.relu(self.head_conv2(x))
+        return jax.nn.sigmoid(self.head_conv3(x)[..., 0].astype(jnp.float32))
 
     def _tiled_tail(
         self, x: jax.Array, size0: tuple[int, int], out_hw: tuple[int, int]
     ) -> jax.Array:
         """fusion_0's resize and out_conv, head_conv1, the resize to `out_hw` and
-        head_conv2/3, in row strips: x (B, h4, w4, F) -> (B, H, W) in (0, 1)."""
-        params = nn.unbox(self.variables["params"])  # in case they come boxed
-        out_conv = params["fusion_0"]["out_conv"]
-        conv1, conv2, conv3 = (params[f"head_conv{i}"] for i in (1, 2, 3))
-        s, dtype = self.tile_rows, self.dtype
+        `_disparity`, in row strips: x (B, h4, w4, F) -> (B, H, W) in (0, 1)."""
+        s = self.tile_rows
         halo = jnp.arange(s + 2, dtype=jnp.int32) - 1  # rows a 3x3 conv reads for s rows
 
-        def head_input(start):  # s rows of head_conv1's output on the 8x grid
+        def head_input(mdl: DPT, start: jax.Array) -> jax.Array:
+            # s rows of head_conv1's output on the 8x grid
             rows = start + halo
-            y = _conv_with(out_conv, _resize_rows(x, rows, size0), dtype)
+            y = mdl.fusion[0].out_conv(_resize_rows(x, rows, size0))
             inside = (rows >= 0) & (rows < size0[0])  # out_conv's bias is not padding
             y = jnp.where(inside[None, :, None, None], y, jnp.zeros((), y.dtype))
-            return _conv_with(conv1, y, dtype, pad_rows=False)
+            return mdl.head_conv1(y)[:, 1:-1]  # the halo rows saw the 'same' padding
 
-        head = _strips(head_input, size0[0], s, self.remat)
+        head = _strips(head_input, self, size0[0], s, self.remat)
 
-        def output(start):  # s rows of the normalised disparity
-            y = _resize_rows(head, start + halo, out_hw)
-            y = nn.relu(_conv_with(conv2, y, dtype, pad_rows=False))
-            return jax.nn.sigmoid(_conv_with(conv3, y, dtype)[..., 0].astype(jnp.float32))
+        def output(mdl: DPT, start: jax.Array) -> jax.Array:
+            # s rows of the normalised disparity
+            return mdl._disparity(_resize_rows(head, start + halo, out_hw))[:, 1:-1]
 
-        return _strips(output, out_hw[0], s, self.remat)
+        return _strips(output, self, out_hw[0], s, self.remat)
