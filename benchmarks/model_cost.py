@@ -211,10 +211,13 @@ def _harvest(model, params, left, right) -> tuple[list[Call], list[tuple]]:
 
         return record
 
-    with mock.patch.object(attention, "get_attention", recording), nn.intercept_methods(interceptor):
+    patched = mock.patch.object(attention, "get_attention", recording)
+    with patched, nn.intercept_methods(interceptor):
         jax.eval_shape(lambda p, a, b: model.apply({"params": p}, a, b), params, left, right)
     if not attention_shapes:
-        raise RuntimeError("nbs_jax.model.attention no longer calls get_attention; update the breakdown")
+        raise RuntimeError(
+            "nbs_jax.model.attention no longer calls get_attention; update the breakdown"
+        )
     return calls, attention_shapes
 
 
