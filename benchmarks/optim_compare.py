@@ -115,7 +115,6 @@ class Classifier(nn.Module):
             pos_grid=6,
             view_embedding=False,
             layerscale_init=0.1,  # DINOv2's 1e-5 suits fine-tuning, not training from scratch
-            decoder_layers=(self.depth - 1,) * 4,  # no decoder here; any valid layers
         )
         encoder = Encoder(config, name="encoder")
         (tokens,) = encoder(images[:, None], (self.depth - 1,))

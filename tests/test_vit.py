@@ -149,7 +149,7 @@ def test_rope_values_needs_rope():
 
 def _captured_logits(qk_norm, x):
     width = x.shape[-1]
-    cfg = ModelConfig(width, 1, 2, 2 * width, decoder_layers=(0, 0, 0, 0), qk_norm=qk_norm)
+    cfg = ModelConfig(width, 1, 2, 2 * width, qk_norm=qk_norm)
     attn = Attention(cfg, capture=True)
     x = x[:, None]  # one view
     params = attn.init(jax.random.key(0), x)

@@ -201,6 +201,10 @@ class ModelConfig:
             raise ConfigError(
                 f"model.init.pos_embed must be 'normal' or 'sincos', got {self.pos_init!r}"
             )
+
+    def check_decoder(self) -> ModelConfig:
+        """Checks the decoder's settings (an encoder built alone needs none of
+        them, e.g. a 2-layer test encoder has no 4 layers to read); returns self."""
         layers = self.decoder_layers
         if len(layers) != 4 or any(not 0 <= i < self.depth for i in layers):
             raise ConfigError(
@@ -227,6 +231,7 @@ class ModelConfig:
                 f"model.decoder.init_disparity must lie in ({low:g}, 1) for output "
                 f"{self.decoder_output!r}, got {self.decoder_init_disparity}"
             )
+        return self
 
     @property
     def head_dim(self) -> int:

@@ -93,7 +93,7 @@ def is_signed(config: ConfigDict) -> bool:
 def build_model(config: ConfigDict, **overrides: Any) -> NBS:
     """The model of `config`. `overrides` replace `ModelConfig` fields at build
     time (e.g. attention="blocked" or dtype=jnp.bfloat16 for inference)."""
-    return NBS(ModelConfig.from_config(config.model, **overrides))
+    return NBS(ModelConfig.from_config(config.model, **overrides).check_decoder())
 
 
 def dummy_inputs(

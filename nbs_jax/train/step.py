@@ -138,7 +138,7 @@ def _grads(loss_fn, params, batch, step, k, mesh, rules, param_shardings):
         (_, terms), grads = grad_fn(params, batch, step)
         return terms, grads
 
-    def body(carry, xs):
+    def body(carry, micro):
         grad_sum, term_sum = carry
         (_, terms), grads = grad_fn(params, micro, step)
         grads = jax.tree.map(lambda g: g.astype(jnp.float32), grads)
@@ -249,4 +249,5 @@ def make_eval_step(
         with jax.set_mesh(mesh):
             return started(params, batch)
 
+    run.jitted = jitted  # for ahead-of-time compilation (nbs compile)
     return run
