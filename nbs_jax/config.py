@@ -159,6 +159,9 @@ def base_config() -> ConfigDict:
     c.optim.muon.rms_coeff = 0.2
     c.optim.muon.lr_scale = 1.0  # Muon's LR / peak_lr
     c.optim.muon.bias_correction = False  # True: optax.contrib.muon's convention
+    # Split Newton-Schulz over the mesh's devices (whole matrices, stacked by
+    # shape): the same update, 1/N of the work per device (nbs_jax.optim.muon).
+    c.optim.muon.distributed = True
     c.optim.adamw = ConfigDict()
     c.optim.adamw.b1 = 0.9
     c.optim.adamw.b2 = 0.95

@@ -257,3 +257,51 @@ def test_inside_optax_partition():
     updates, _ = tx.update(grads, tx.init(params))
     np.testing.assert_array_equal(updates["b"], grads["b"])
     assert not np.allclose(updates["w"], grads["w"])
+
+
+def _muon_direction(shapes, distributed):
+    from nbs_jax.optim import ADAMW, MUON, matrix_specs, param_labels
+
+    return optax.partition(
+        {
+            MUON: scale_by_muon(matrix_specs(shapes), distributed=distributed),
+            ADAMW: optax.scale_by_adam(),
+        },
+        param_labels(shapes),
+    )
+
+
+@pytest.mark.parametrize("mesh", [("mesh.data=8",), ("mesh.data=2", "mesh.fsdp=4")])
+def test_distributed_newton_schulz_is_the_replicated_update(mesh):
+    """On 8 devices (data 8, and fsdp 4 x data 2) the bank-split Newton-Schulz
+    gives the replicated update, and each device runs a fraction of it."""
+    from helpers import TINY_MODEL, random_params
+
+    from nbs_jax.config import load_config
+    from nbs_jax.model import abstract_params, param_logical_axes
+    from nbs_jax.train import mesh as mesh_lib
+    from nbs_jax.train import partitioning
+
+    config = load_config("nbs_tiny", [*TINY_MODEL, "mesh.fsdp_min_size=64", *mesh])
+    devices = mesh_lib.make_mesh(config.mesh)
+    rules = partitioning.logical_rules(config.mesh, devices)
+    shapes = abstract_params(config)
+    shardings = partitioning.tree_shardings(
+        param_logical_axes(config), shapes, devices, rules, config.mesh.fsdp_min_size
+    )
+    params, grads = (jax.device_put(random_params(config, s), shardings) for s in (0, 1))
+
+    def run(distributed):
+        tx = _muon_direction(shapes, distributed)
+        step = lambda p, g: tx.update(g, tx.init(p), p)[0]
+        with jax.set_mesh(devices):
+            jitted = jax.jit(step, in_shardings=(shardings, shardings), out_shardings=shardings)
+            compiled = jitted.lower(params, grads).compile()
+            flops = compiled.cost_analysis()
+            flops = (flops[0] if isinstance(flops, (list, tuple)) else flops)["flops"]
+            return compiled(params, grads), flops
+
+    (split, split_flops), (whole, whole_flops) = run(True), run(False)
+    for a, b in zip(jax.tree.leaves(split), jax.tree.leaves(whole), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+    assert split_flops < 0.6 * whole_flops, (split_flops, whole_flops)

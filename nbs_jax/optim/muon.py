@@ -28,6 +28,18 @@ Which axes of a parameter form the matrix is declared per leaf by a
 `MatrixSpec`, never guessed from `ndim == 2`: an attention kernel (D, H, hd)
 is the matrix (D, H*hd), an output kernel (H, hd, D) is (H*hd, D), and a
 layer-stacked kernel's leading axis is a batch axis that NS maps over.
+
+Distributed Newton-Schulz (`distributed=True`, the default). Under data
+parallelism every device holds the whole gradient, so a plain SPMD program
+has every device orthogonalise every matrix: for ViT-L about 7 TFLOP a
+step, done N times over on N devices. Instead, the matrices of one shape
+are stacked into a bank (modded-nanogpt's layout), padded with zero
+matrices to a multiple of the mesh's device count, and the bank is
+constrained to be split along its matrix axis over every mesh axis: each
+device iterates on 1/N of the matrices, and XLA gathers the results where
+the parameters need them. Each matrix goes through the same iteration, so
+the update is the replicated one up to float rounding. Outside a mesh, or on
+a mesh of one device, nothing changes.
 """
 
 from __future__ import annotations
@@ -40,6 +52,7 @@ from typing import Any, Literal, NamedTuple
 import jax
 import jax.numpy as jnp
 import optax
+from jax.sharding import PartitionSpec
 
 NS_COEFFS = (3.4445, -4.7750, 2.0315)
 ScaleRule = Literal["moonshot", "keller"]
@@ -131,6 +144,67 @@ def orthogonalize(
     return jnp.transpose(ns.reshape(moved.shape), tuple(perm.index(i) for i in range(x.ndim)))
 
 
+def _matrix_view(x: jax.Array, spec: MatrixSpec) -> tuple[jax.Array, Any]:
+    """x as a stack of (rows <= cols) matrices, and how to put it back."""
+    spec.check(x.shape)
+    perm = spec.batch + spec.fan_in + spec.fan_out
+    fan_in, fan_out = spec.fans(x.shape)
+    moved = jnp.transpose(x, perm)
+    mats = moved.reshape(-1, fan_in, fan_out)
+    wide = fan_in > fan_out  # newton_schulz's own orientation, so it keeps it
+    if wide:
+        mats = mats.transpose(0, 2, 1)
+
+    def back(out: jax.Array) -> jax.Array:
+        out = out.transpose(0, 2, 1) if wide else out
+        return jnp.transpose(out.reshape(moved.shape), tuple(perm.index(i) for i in range(x.ndim)))
+
+    return mats, back
+
+
+def _mesh_split() -> tuple[tuple[str, ...], int]:
+    """The axes of the mesh in force and their device count (no mesh: (), 1)."""
+    mesh = jax.sharding.get_abstract_mesh()
+    if mesh.empty:
+        return (), 1
+    return tuple(mesh.axis_names), math.prod(mesh.axis_sizes)
+
+
+def distributed_orthogonalize(
+    xs: Sequence[jax.Array],
+    specs: Sequence[MatrixSpec],
+    steps: int = 5,
+    coeffs: tuple[float, float, float] = NS_COEFFS,
+    dtype: jnp.dtype | str = jnp.float32,
+    eps: float = 1e-8,
+) -> list[jax.Array]:
+    """`orthogonalize` of every x, with the work split over the devices of the
+    mesh in force (see the module doc); the per-leaf path on one device."""
+    axes, devices = _mesh_split()
+    if devices == 1:
+        return [
+            orthogonalize(x, s, steps, coeffs, dtype, eps) for x, s in zip(xs, specs, strict=True)
+        ]
+    views = [_matrix_view(x, s) for x, s in zip(xs, specs, strict=True)]
+    banks: dict[tuple[int, int], list[int]] = {}
+    for i, (mats, _) in enumerate(views):
+        banks.setdefault(mats.shape[1:], []).append(i)
+    out: list[jax.Array | None] = [None] * len(xs)
+    for members in banks.values():
+        bank = jnp.concatenate([views[i][0] for i in members])
+        n = bank.shape[0]
+        pad = -n % devices
+        bank = jnp.pad(bank, ((0, pad), (0, 0), (0, 0)))
+        bank = jax.lax.with_sharding_constraint(bank, PartitionSpec(axes))
+        ns = jax.vmap(lambda m: newton_schulz(m, steps, coeffs, dtype, eps))(bank)[:n]
+        start = 0
+        for i in members:
+            mats, back = views[i]
+            out[i] = back(ns[start : start + mats.shape[0]])
+            start += mats.shape[0]
+    return out
+
+
 def update_scale(shape: Sequence[int], spec: MatrixSpec, rule: ScaleRule, rms: float) -> float:
     """Per-matrix factor applied to the orthogonalised update."""
     fan_in, fan_out = spec.fans(shape)
@@ -182,6 +256,7 @@ def scale_by_muon(
     bias_correction: bool = False,
     mu_dtype: jnp.dtype | str | None = None,
     eps: float = 1e-8,
+    distributed: bool = True,
 ) -> optax.GradientTransformation:
     """Muon's direction: momentum, Newton-Schulz, shape scaling (no LR, no decay).
 
@@ -199,6 +274,8 @@ def scale_by_muon(
       bias_correction: optax.contrib.muon's bias-corrected momentum (see module doc).
       mu_dtype: momentum dtype; None keeps the parameter dtype.
       eps: added to the Frobenius norm before dividing.
+      distributed: split Newton-Schulz over the devices of the mesh in force
+        (see the module doc); the same update, 1/N of the work per device.
     """
     if scale_rule not in SCALE_RULES:
         raise ValueError(f"unknown Muon scale rule {scale_rule!r}; expected one of {SCALE_RULES}")
@@ -215,7 +292,7 @@ def scale_by_muon(
         count = optax.safe_increment(state.count)
         t = count.astype(jnp.float32)
 
-        def direction(spec, g, mu):
+        def momentum(spec, g, mu):
             g32 = g.astype(jnp.float32)
             m = beta * mu.astype(jnp.float32) + (1 - beta) * g32
             if bias_correction and nesterov:
@@ -224,15 +301,34 @@ def scale_by_muon(
                 u = m / (1 - beta**t)
             else:
                 u = beta * m + (1 - beta) * g32 if nesterov else m
-            o = orthogonalize(u, spec, ns_steps, ns_coeffs, ns_dtype, eps)
-            o = o * update_scale(g.shape, spec, scale_rule, rms_coeff)
-            return o.astype(g.dtype), m.astype(mu.dtype)
+            return u, m.astype(mu.dtype)
 
-        out = _map_specs(direction, specs, updates, state.mu)
-        # `out` holds (update, momentum) pairs at Muon positions; split them.
+        out = _map_specs(momentum, specs, updates, state.mu)
+        # `out` holds (direction, momentum) pairs at Muon positions; split them.
         pick = lambda i: lambda s, o: o if s is None else o[i]
-        new_updates = jax.tree.map(pick(0), specs, out, is_leaf=_is_spec)
+        directions = jax.tree.map(pick(0), specs, out, is_leaf=_is_spec)
         new_mu = jax.tree.map(pick(1), specs, out, is_leaf=_is_spec)
+
+        # Orthogonalise all Muon leaves at once, so that a mesh can share the work.
+        flat_specs, treedef = jax.tree.flatten(specs, is_leaf=_is_spec)
+        flat_u = treedef.flatten_up_to(directions)
+        flat_g = treedef.flatten_up_to(updates)
+        muon_leaves = [i for i, s in enumerate(flat_specs) if s is not None]
+        us = [flat_u[i] for i in muon_leaves]
+        ss = [flat_specs[i] for i in muon_leaves]
+        if distributed:
+            os_ = distributed_orthogonalize(us, ss, ns_steps, ns_coeffs, ns_dtype, eps)
+        else:
+            os_ = [
+                orthogonalize(u, s, ns_steps, ns_coeffs, ns_dtype, eps)
+                for u, s in zip(us, ss, strict=True)
+            ]
+        for i, o in zip(muon_leaves, os_, strict=True):
+            g = flat_g[i]
+            flat_u[i] = (o * update_scale(g.shape, flat_specs[i], scale_rule, rms_coeff)).astype(
+                g.dtype
+            )
+        new_updates = treedef.unflatten(flat_u)
         return new_updates, MuonState(count=count, mu=new_mu)
 
     return optax.GradientTransformation(init_fn, update_fn)

@@ -177,6 +177,7 @@ def build_optimizer(
                     scale_rule=o.muon.scale_rule,
                     rms_coeff=o.muon.rms_coeff,
                     bias_correction=o.muon.bias_correction,
+                    distributed=o.muon.distributed,
                 ),
                 labels_lib.ADAMW: optax.scale_by_adam(o.adamw.b1, o.adamw.b2, o.adamw.eps),
             },
