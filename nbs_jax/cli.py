@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from nbs_jax._malloc import tune_malloc
 from nbs_jax.errors import NbsError
 
-COMMANDS = ("info", "train", "eval", "predict", "export", "convert", "data", "demo")
+COMMANDS = ("info", "train", "eval", "predict", "export", "convert", "data", "demo", "compile")
 # Commands that keep glibc's malloc defaults unless NBS_MALLOC_TUNING=1: the
 # tuning slows training's threads (nbs_jax/_malloc.py has the figures).
 UNTUNED_COMMANDS = ("train", "demo")

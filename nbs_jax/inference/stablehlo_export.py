@@ -32,6 +32,7 @@ from nbs_jax.config import ConfigDict, config_to_dict, model_only_config, parse_
 from nbs_jax.errors import ConfigError
 from nbs_jax.inference import bundle_runner as bundle
 from nbs_jax.inference.predictor import check_resolution, model_forward
+from nbs_jax.ops.attention import lowering_for
 
 WEIGHT_MODES = ("embedded", "separate")
 PLATFORMS = ("cpu", "cuda", "rocm", "tpu")
@@ -79,7 +80,9 @@ def export_forward(
     else:
         abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params)
         fn, args = jax.jit(forward), (abstract, image, image)
-    with kernels.disabled():  # pure JAX: no custom call in the module
+    # Pure JAX (no CPU kernel's custom call in the module), and the hardware
+    # kernels check the platforms exported for, not this host's.
+    with kernels.disabled(), lowering_for(platforms):
         return jax_export.export(fn, platforms=platforms)(*args)
 
 

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from nbs_jax.model import from_scratch, sequence_parallel
 from nbs_jax.model.config import ModelConfig
 from nbs_jax.model.layers import dense_init, layer_norm, logical
-from nbs_jax.ops.attention import AttentionFn, attend_views, get_attention
+from nbs_jax.ops.attention import PER_DEVICE, AttentionFn, attend_views, get_attention
 
 
 class HeadProjection(nn.Module):
@@ -102,7 +102,9 @@ class Attention(nn.Module):
     def _attend(self, joint: bool | jax.Array, tokens: int | None) -> AttentionFn:
         c = self.config
         attend = get_attention(c.attention, c.attention_block_size, c.attention_remat_queries)
-        if tokens is None:
+        if tokens is None and c.attention in PER_DEVICE and sequence_parallel.mesh_devices() > 1:
+            scoped = functools.partial(sequence_parallel.per_device, attend)
+        elif tokens is None:
             scoped = functools.partial(attend_views, attend)
         else:
             scoped = functools.partial(sequence_parallel.attention, attend, tokens=tokens)

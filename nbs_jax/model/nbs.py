@@ -120,12 +120,14 @@ def init_params(config: ConfigDict, rng: jax.Array, model: NBS | None = None) ->
 
 def abstract_params(config: ConfigDict, model: NBS | None = None) -> Any:
     """Parameter ShapeDtypeStructs (unboxed), without allocating them."""
-    return jax.eval_shape(lambda r: nn.unbox(_boxed_params(config, model, r)), jax.random.key(0))
+    # The key is made inside: nothing runs eagerly (a mesh in force may be of
+    # compile-only devices, nbs_jax.aot).
+    return jax.eval_shape(lambda: nn.unbox(_boxed_params(config, model, jax.random.key(0))))
 
 
 def param_logical_axes(config: ConfigDict, model: NBS | None = None) -> Any:
     """A pytree like the params holding each leaf's logical axes (a PartitionSpec)."""
-    boxed = jax.eval_shape(lambda r: _boxed_params(config, model, r), jax.random.key(0))
+    boxed = jax.eval_shape(lambda: _boxed_params(config, model, jax.random.key(0)))
     return nn.get_partition_spec(boxed)
 
 

@@ -37,6 +37,8 @@ of nbs_jax.ops.attention.
 
 from __future__ import annotations
 
+import math
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -118,6 +120,28 @@ def _spec(names: tuple[str | None, ...], shape: tuple[int, ...]) -> PartitionSpe
             size *= mesh[name]
         spec.append(axes if dim % size == 0 else None)
     return PartitionSpec(*spec)
+
+
+def mesh_devices() -> int:
+    """Devices of the mesh in force (1 outside a mesh)."""
+    return math.prod(_mesh_shape().values()) if _mesh_shape() else 1
+
+
+def per_device(
+    fn: AttentionFn, q: jax.Array, k: jax.Array, v: jax.Array, *, joint: bool
+) -> jax.Array:
+    """`attend_views` inside a `shard_map` over the mesh in force, on unsharded
+    tokens (B, V, N, H, hd): each device runs `fn` on its own batch (and head)
+    shard. For kernels XLA cannot partition, such as the Mosaic and Triton
+    custom calls of the Pallas kernels."""
+    spec = _spec(QKV_AXES, q.shape)
+    spec = PartitionSpec(*spec[:2], None, *spec[3:])  # whole tokens per device
+    return jax.shard_map(
+        lambda q, k, v: attend_views(fn, q, k, v, joint=joint),
+        in_specs=(spec, spec, spec),
+        out_specs=spec,
+        check_vma=False,
+    )(q, k, v)
 
 
 def attention(

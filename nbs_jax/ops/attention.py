@@ -58,9 +58,11 @@ always uses "xla" and is unaffected.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -83,8 +85,49 @@ IMPLEMENTATIONS = (
     "pallas_gpu",
 )
 
-# The jax backend each hardware-only implementation needs (jax.default_backend()).
+# Kernels XLA cannot partition (Mosaic and Triton custom calls): on a mesh of
+# several devices they run per device, inside a shard_map.
+PER_DEVICE = ("pallas_tpu", "pallas_gpu")
+
+# The platform each hardware-only implementation needs ("gpu" covers cuda and rocm).
 REQUIRED_BACKEND = {"cudnn": "gpu", "pallas_tpu": "tpu", "pallas_gpu": "gpu", "fused_cpu": "cpu"}
+
+# Platforms a program is being lowered for, where the caller says so (export).
+_LOWERING: contextvars.ContextVar[tuple[str, ...] | None] = contextvars.ContextVar(
+    "nbs_lowering_platforms", default=None
+)
+
+
+def _platform(name: str) -> str:
+    name = name.lower()
+    return "gpu" if name in ("cuda", "rocm", "gpu") else name
+
+
+@contextlib.contextmanager
+def lowering_for(platforms: Sequence[str]) -> Iterator[None]:
+    """Inside, programs are traced for `platforms` (e.g. a `jax.export` for
+    ("cpu", "cuda")): the hardware-only implementations check these."""
+    token = _LOWERING.set(tuple(_platform(p) for p in platforms))
+    try:
+        yield
+    finally:
+        _LOWERING.reset(token)
+
+
+def target_platforms() -> tuple[str, ...]:
+    """The platforms the program being traced will run on: those of
+    `lowering_for`, else the platform of the mesh in force (`jax.set_mesh`,
+    whose devices may be a TPU topology compiled for from a CPU host), else
+    jax's default backend. Never the host's backend alone, when the mesh says
+    otherwise."""
+    explicit = _LOWERING.get()
+    if explicit:
+        return explicit
+    mesh = jax.sharding.get_abstract_mesh()
+    device = None if mesh.empty else mesh.abstract_device
+    if device is not None and device.platform:
+        return (_platform(device.platform),)
+    return (_platform(jax.default_backend()),)
 
 
 def xla_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
@@ -307,14 +350,16 @@ def cudnn_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
 
 
 def _require_backend(name: str) -> None:
-    backend = jax.default_backend()
-    if backend != REQUIRED_BACKEND[name]:
+    """Raises ConfigError unless every platform the program is lowered for
+    (`target_platforms`) is the one `name` needs."""
+    platforms = target_platforms()
+    if any(p != REQUIRED_BACKEND[name] for p in platforms):
         hint = "" if name == "fused_cpu" else (
             f" (pass interpret=True to {name}_attention to emulate it on CPU)"
         )  # fmt: skip
         raise ConfigError(
-            f"model.attention={name!r} needs a {REQUIRED_BACKEND[name].upper()}; jax runs on "
-            f"{backend}{hint}"
+            f"model.attention={name!r} needs a {REQUIRED_BACKEND[name].upper()}; the program "
+            f"is lowered for {', '.join(platforms)}{hint}"
         )
 
 
@@ -369,9 +414,10 @@ def pallas_tpu_attention(
     own backward kernels (dK/dV and dQ).
 
     `interpret=True` runs the kernel in Pallas TPU interpret mode
-    (`pltpu.force_tpu_interpret_mode`), which works on CPU; without it anything
-    but a TPU backend raises a ConfigError (checked at trace time from
-    `jax.default_backend()`, so a TPU export cannot be traced on a CPU host).
+    (`pltpu.force_tpu_interpret_mode`), which works on CPU; without it, a
+    program lowered for anything but a TPU raises a ConfigError (checked at
+    trace time against `target_platforms()`: a mesh of TPU topology devices on
+    a CPU host compiles the real kernel through Mosaic).
     """
     from jax.experimental.pallas.ops.tpu import flash_attention as tpu_flash
 
@@ -444,8 +490,8 @@ def pallas_gpu_attention(
     Triton backward kernel (blocks of `backward_block_size`).
 
     `interpret=True` runs it in Pallas interpret mode, which works on CPU;
-    without it anything but a GPU backend raises a ConfigError (checked at
-    trace time from `jax.default_backend()`). On a GPU, fp32 inputs go through
+    without it, a program lowered for anything but a GPU raises a ConfigError
+    (checked at trace time against `target_platforms()`). On a GPU, fp32 inputs go through
     the kernel's default-precision dots, which Triton may run as TF32.
     """
     from jax.experimental.pallas.ops.gpu import attention as gpu_flash

@@ -60,7 +60,7 @@ def state_shardings(
         params = _init_params(model, config, key)
         return TrainState(jnp.zeros((), jnp.int32), params, tx.init(params))
 
-    abstract = jax.eval_shape(init, _init_key(0))
+    abstract = jax.eval_shape(lambda: init(_init_key(0)))
     min_size = config.mesh.fsdp_min_size
     replicated = NamedSharding(mesh, PartitionSpec())
     shardings = TrainState(

@@ -1,0 +1,97 @@
+"""The recipe compiled for TPU slices from this host (`nbs compile`), as a table.
+
+    python benchmarks/compile_tpu.py --rows stage1_v5p [--out runs/compile_tpu.jsonl]
+    python benchmarks/compile_tpu.py --table runs/compile_tpu.jsonl   # print what was measured
+
+Each row is one `nbs compile --json` in a fresh process (a ViT-L train step
+takes 10-20 minutes of XLA:TPU compile on 2 cores, so build the table over
+several sittings: rows append to `--out`, one JSON object per function). The
+printed table has, per row: peak HBM per chip and whether it fits, compiled
+over ideal FLOPs, collective GiB per chip, the roofline bound and its MFU,
+and the compile time. Needs libtpu (`pip install -e '.[tpu]'`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+# Scanned layers: one block to compile (an unrolled ViT-L step takes far longer).
+SCAN = ["model.scan_layers=true"]
+PALLAS = [*SCAN, "model.attention=pallas_tpu"]
+REPLICATED_NS = [*PALLAS, "optim.muon.distributed=false"]
+# name -> (config, topology, overrides). The configs' global batch is 128 pairs.
+ROWS = {
+    "stage1_v5p": ("stage1_base", "v5p:4x4x4", PALLAS),
+    "stage1_v5p_replicated_ns": ("stage1_base", "v5p:4x4x4", REPLICATED_NS),
+    "stage1_v5p_fsdp": ("stage1_base", "v5p:4x4x4", [*PALLAS, "mesh.data=1", "mesh.fsdp=-1"]),
+    "stage1_v5p_blocked": ("stage1_base", "v5p:4x4x4", [*SCAN, "model.attention=blocked"]),
+    "stage1_v5e": ("stage1_base", "v5e:16x16", PALLAS),
+    "stage2_1288_v5p": ("stage2_highres_1288x882", "v5p:4x4x4", PALLAS),
+    "stage2_1610_v5p": ("stage2_highres_1610x1106", "v5p:4x4x4", PALLAS),
+    "stage2_1932_v5p": ("stage2_highres_1932x1330", "v5p:4x4x4", PALLAS),
+    "stage2_polish_v5p": ("stage2_highres_polish_fp32", "v5p:4x4x4", PALLAS),
+    "stage3_v5p": ("stage3_finetune", "v5p:4x4x4", PALLAS),
+}  # fmt: skip
+
+
+def run_row(name: str, functions: str, out: Path) -> list[dict]:
+    config, topo, overrides = ROWS[name]
+    sets = [a for o in overrides for a in ("--set", o)]
+    cmd = [sys.executable, "-m", "nbs_jax", "compile", "--config", config, "--topology", topo,
+           *sets, "--functions", functions, "--json"]  # fmt: skip
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode:
+        print(proc.stderr[-4000:], file=sys.stderr)
+        raise SystemExit(f"{name}: nbs compile failed ({proc.returncode})")
+    rows = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    for r in rows:
+        r.update(row=name, command=" ".join(cmd[1:]), wall_s=time.perf_counter() - t0)
+    with out.open("a") as f:
+        for r in rows:
+            f.write(json.dumps(r) + "\n")
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    head = ("| row | function | topology | peak GiB / HBM | fits | FLOPs ratio | collectives GiB "
+            "| roofline ms | MFU bound | compile s |")  # fmt: skip
+    lines = [head, "|" + "---|" * 10]
+    for r in rows:
+        coll = sum(c["bytes"] for c in r["collectives"].values()) / 1024**3
+        lines.append(
+            f"| {r.get('row', r['config'])} | {r['function']} | {r['topology']} | "
+            f"{r['peak_gib']:.1f} / {r['hbm_per_chip_gib']:.0f} | {'yes' if r['fits'] else 'NO'} | "
+            f"{r['flops_ratio']:.3f} | {coll:.2f} | {r['roofline_step_s'] * 1e3:.0f} | "
+            f"{r['mfu_bound']:.2f} | {r['compile_s']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rows", default="", help=f"comma-separated names of {list(ROWS)}")
+    parser.add_argument("--functions", default="train_step")
+    parser.add_argument("--out", default="runs/compile_tpu.jsonl")
+    parser.add_argument("--table", help="print the table of a JSONL file and exit")
+    args = parser.parse_args()
+    if args.table:
+        print(table([json.loads(x) for x in Path(args.table).read_text().splitlines() if x]))
+        return
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for name in filter(None, args.rows.split(",")):
+        if name not in ROWS:
+            raise SystemExit(f"unknown row {name!r}; rows: {', '.join(ROWS)}")
+        rows += run_row(name, args.functions, out)
+        print(table(rows), flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,389 @@
+"""What a compiled program does, read from its optimized HLO text.
+
+XLA's `cost_analysis()` counts a loop body once, so for a scanned layer stack
+or Newton-Schulz's `fori_loop` it reports a fraction of the work. Here every
+computation is weighted by how often it runs: a while loop's body by its
+`known_trip_count` (the number XLA attaches to loops of static length), a
+fusion or call by its caller's count, and the branches of a conditional by
+1 / (number of branches) each (the scanned encoder's local/global `cond`:
+the mean of the two scopes, not their schedule's mix).
+
+- FLOPs: 2 x output elements x contracted size for every `dot`, the same for
+  every `convolution` (kernel window x input features / groups), and the
+  `flops` of a custom call's cost estimate where it carries one (a Pallas
+  kernel); elementwise work is not counted.
+- Collectives: count and bytes by kind (all-gather, reduce-scatter,
+  all-reduce, all-to-all, permute), the bytes being the larger of the
+  operand and the result (what a device sends or receives), and by the mesh
+  axes their replica groups span.
+- Buffers: the arrays the program materialises (results of instructions
+  outside fused computations), so that a (tokens x tokens) score buffer can
+  be looked for.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import math
+import re
+from collections import defaultdict
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import numpy as np
+
+_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2,
+          "s32": 4, "u32": 4, "f32": 4, "s64": 8, "u64": 8, "f64": 8, "c64": 8,
+          "c128": 16, "s4": 0.5, "u4": 0.5}  # fmt: skip
+_ARRAY = re.compile(r"\b([a-z]+\d*(?:e\d+m\d+\w*)?)\[([\d,]*)\]")
+_HEADER = re.compile(r"^(ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*")
+_CALLS = re.compile(
+    r"\b(calls|to_apply|body|condition|true_computation|false_computation)=%?([\w.\-]+)"
+)
+_BRANCHES = re.compile(r"branch_computations=\{([^}]*)\}")
+_TRIP = re.compile(r'"known_trip_count"\s*:\s*\{\s*"n"\s*:\s*"?(\d+)')
+
+# Instructions that move no data of their own (control flow passes buffers).
+_NO_TRAFFIC = {"parameter", "constant", "tuple", "get-tuple-element", "bitcast", "while",
+               "conditional", "call", "after-all", "partition-id", "replica-id"}  # fmt: skip
+
+KINDS = {
+    "all-gather": "all-gather",
+    "all-gather-start": "all-gather",
+    "reduce-scatter": "reduce-scatter",
+    "all-reduce": "all-reduce",
+    "all-reduce-start": "all-reduce",
+    "all-to-all": "all-to-all",
+    "ragged-all-to-all": "all-to-all",
+    "collective-permute": "permute",
+    "collective-permute-start": "permute",
+}
+
+
+@dataclasses.dataclass
+class Instruction:
+    name: str
+    shape: str  # the result shape's text
+    opcode: str
+    operands: str  # the operands' shapes, space-separated (resolved by name)
+    attributes: str  # the rest of the line
+
+
+def _top_level_split(text: str) -> list[str]:
+    """Splits at commas outside brackets: 'f32[2,3] %a, %b' -> ['f32[2,3] %a', ' %b']."""
+    parts, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        depth += ch in "([{"
+        depth -= ch in ")]}"
+        if ch == "," and depth == 0:
+            parts.append(text[start:i])
+            start = i + 1
+    parts.append(text[start:])
+    return [p for p in parts if p.strip()]
+
+
+def _split_shape(rest: str) -> tuple[str, str]:
+    """'f32[2]{0} dot(...)' or '(f32[2], s32[]) while(...)' -> (shape, the rest)."""
+    if rest.startswith("("):
+        depth = 0
+        for i, ch in enumerate(rest):
+            depth += ch == "("
+            depth -= ch == ")"
+            if depth == 0:
+                return rest[: i + 1], rest[i + 1 :].lstrip()
+    shape, _, tail = rest.partition(" ")
+    return shape, tail
+
+
+def _split_call(text: str) -> tuple[str, str, str]:
+    """'dot(a, b), lhs_contracting_dims={1}' -> ('dot', 'a, b', ', lhs_...')."""
+    opcode, _, rest = text.partition("(")
+    depth = 1
+    for i, ch in enumerate(rest):
+        depth += ch == "("
+        depth -= ch == ")"
+        if depth == 0:
+            return opcode.strip(), rest[:i], rest[i + 1 :]
+    return opcode.strip(), rest, ""
+
+
+def parse(text: str) -> dict[str, list[Instruction]]:
+    """Computation name -> its instructions; the entry computation is 'ENTRY'.
+    Computations start at column 0 and end with a lone '}'; instructions are
+    indented."""
+    computations: dict[str, list[Instruction]] = {}
+    current: list[Instruction] | None = None
+    for line in text.splitlines():
+        if line and not line[0].isspace() and line.rstrip().endswith("{"):
+            header = _HEADER.match(line)
+            if header and not line.startswith("HloModule"):
+                key = "ENTRY" if header.group(1) else header.group(2)
+                current = computations.setdefault(key, [])
+            continue
+        if line.strip() == "}":
+            current = None
+            continue
+        m = _INSTR.match(line)
+        if m is None or current is None:
+            continue
+        shape, rest = _split_shape(line[m.end() :])
+        opcode, operands, attributes = _split_call(rest)
+        current.append(Instruction(m.group(1), shape, opcode, operands, attributes))
+    for instrs in computations.values():  # operands by name -> their shapes
+        shapes = {i.name: i.shape for i in instrs}
+        for instr in instrs:
+            resolved = []
+            for operand in _top_level_split(instr.operands):
+                if _ARRAY.search(operand):  # printed with its shape
+                    resolved.append(operand)
+                else:
+                    resolved.append(shapes.get(operand.strip().lstrip("%"), ""))
+            instr.operands = " ".join(resolved)
+    return computations
+
+
+def arrays(shape: str) -> list[tuple[str, tuple[int, ...]]]:
+    """The (dtype, dims) of every array in a shape's text (tuples flattened)."""
+    return [
+        (dtype, tuple(int(d) for d in dims.split(",") if d))
+        for dtype, dims in _ARRAY.findall(shape)
+        if dtype in _BYTES or dtype.startswith("f8")
+    ]
+
+
+def nbytes(shape: str) -> float:
+    return sum(_BYTES.get(t, 1) * math.prod(d) for t, d in arrays(shape))
+
+
+def _callees(instr: Instruction) -> Iterator[tuple[str, float]]:
+    """(computation, runs per run of `instr`)."""
+    trip = _TRIP.search(instr.attributes)
+    times = float(trip.group(1)) if trip else 1.0
+    for key, name in _CALLS.findall(instr.attributes):
+        yield name, times if key in ("body", "condition") else 1.0
+    branches = _BRANCHES.search(instr.attributes)
+    if branches:
+        names = [b.strip().lstrip("%") for b in branches.group(1).split(",") if b.strip()]
+        for name in names:
+            yield name, 1.0 / len(names)
+
+
+def weights(computations: dict[str, list[Instruction]]) -> tuple[dict[str, float], set[str]]:
+    """Runs of each computation per run of the entry, and the fused computations."""
+    runs: dict[str, float] = defaultdict(float)
+    fused: set[str] = set()
+    runs["ENTRY"] = 1.0
+    seen = {"ENTRY"}
+    edges: dict[str, list[tuple[str, float]]] = {}
+    for name, instrs in computations.items():
+        out = []
+        for instr in instrs:
+            callees = list(_callees(instr))
+            if instr.opcode == "conditional" and not _BRANCHES.search(instr.attributes):
+                callees = [(c, 0.5) for c, _ in callees]
+            if instr.opcode == "fusion":
+                fused.update(c for c, _ in callees)
+            out.extend(callees)
+        edges[name] = out
+    indegree: dict[str, int] = defaultdict(int)
+    for callees in edges.values():
+        for c, _ in callees:
+            indegree[c] += 1
+    # Kahn's order from the entry (the call graph is a DAG).
+    queue, order = ["ENTRY"], []
+    pending = dict(indegree)
+    while queue:
+        name = queue.pop()
+        order.append(name)
+        for c, _ in edges.get(name, []):
+            pending[c] -= 1
+            if pending[c] == 0 and c not in seen:
+                seen.add(c)
+                queue.append(c)
+    for name in order:
+        for c, w in edges.get(name, []):
+            runs[c] += runs[name] * w
+    # Fused computations inherit: a computation called by a fusion is fused too.
+    for name in order:
+        if name in fused:
+            fused.update(c for c, _ in edges.get(name, []))
+    return dict(runs), fused
+
+
+def _dims(attrs: str, key: str) -> tuple[int, ...]:
+    m = re.search(rf"{key}=\{{([\d,]*)\}}", attrs)
+    return tuple(int(d) for d in m.group(1).split(",") if d) if m else ()
+
+
+def _dot_flops(instr: Instruction) -> float:
+    out = arrays(instr.shape)
+    lhs = arrays(instr.operands)
+    if not out or not lhs:
+        return 0.0
+    contracted = math.prod(lhs[0][1][d] for d in _dims(instr.attributes, "lhs_contracting_dims"))
+    return 2.0 * math.prod(out[0][1]) * contracted
+
+
+def _conv_flops(instr: Instruction) -> float:
+    out, ins = arrays(instr.shape), arrays(instr.operands)
+    labels = re.search(r"dim_labels=(\w+)_(\w+)->(\w+)", instr.attributes)
+    if not out or len(ins) < 2 or labels is None:
+        return 0.0
+    kernel_labels = labels.group(2)
+    kernel = ins[1][1]
+    # Kernel elements per output element: all kernel dims but the output features.
+    per_output = math.prod(n for n, lab in zip(kernel, kernel_labels, strict=False) if lab != "o")
+    return 2.0 * math.prod(out[0][1]) * per_output
+
+
+def _custom_flops(instr: Instruction) -> float:
+    m = re.search(r'"flops"\s*:\s*"?(\d+)', instr.attributes)
+    return float(m.group(1)) if m else 0.0
+
+
+@dataclasses.dataclass
+class Analysis:
+    flops: float
+    collectives: dict[str, dict[str, float]]  # kind -> {count, bytes}
+    collectives_by_axes: dict[str, dict[str, float]]  # "data+fsdp" -> {count, bytes}
+    custom_calls: list[str]  # distinct custom-call targets
+    buffers: list[tuple[str, tuple[int, ...]]]  # materialised arrays (dtype, dims), distinct
+    hbm_bytes: float  # operands read + results written by unfused instructions
+    unknown_trip_counts: int  # while loops without a known trip count (counted once)
+
+    def largest_square(self) -> int:
+        """The largest n of a materialised floating-point (..., n, n) array (an
+        attention score buffer has this shape), 0 if none."""
+        return max(
+            (d[-1] for t, d in self.buffers if t[0] in "fb" and len(d) >= 2 and d[-1] == d[-2]),
+            default=0,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+_MESH_GROUPS = re.compile(r"replica_groups=mesh\[([^\]]*)\]\s*\{([^}]*)\}")
+
+
+def _replica_groups(attrs: str) -> list[list[int]] | None:
+    """A collective's device groups, from any of HLO's spellings: explicit
+    lists, iota tiles (`[2,4]<=[8]`, `[4,2]<=[2,4]T(1,0)`), mesh axes
+    (`mesh['axis_0'=2,'axis_1'=4] {'axis_1'}`: devices in row-major order over
+    those sizes, grouped along the named axes), or a permute's pairs."""
+    m = _MESH_GROUPS.search(attrs)
+    if m:
+        sizes = [int(s) for s in re.findall(r"'axis_\d+'=(\d+)", m.group(1))]
+        used = {int(i) for i in re.findall(r"'axis_(\d+)'", m.group(2))}
+        ids = np.arange(math.prod(sizes)).reshape(sizes)
+        axes = [i for i in range(len(sizes)) if i in used]
+        rest = [i for i in range(len(sizes)) if i not in used]
+        size = math.prod(sizes[i] for i in axes)
+        return ids.transpose(rest + axes).reshape(-1, size).tolist()
+    m = re.search(r"replica_groups=\{((?:\{[\d,]*\},?)*)\}", attrs)
+    if m:
+        groups = re.findall(r"\{([\d,]*)\}", m.group(1))
+        return [[int(x) for x in g.split(",") if x] for g in groups]
+    m = re.search(r"replica_groups=\[([\d,]+)\]<=\[([\d,]+)\](?:T\(([\d,]+)\))?", attrs)
+    if m:
+        shape = [int(x) for x in m.group(1).split(",")]
+        dims = [int(x) for x in m.group(2).split(",")]
+        ids = np.arange(math.prod(dims)).reshape(dims)
+        if m.group(3):
+            ids = ids.transpose([int(x) for x in m.group(3).split(",")])
+        return ids.reshape(shape).tolist()
+    m = re.search(r"source_target_pairs=\{((?:\{\d+,\d+\},?)*)\}", attrs)
+    if m:
+        return [[int(a), int(b)] for a, b in re.findall(r"\{(\d+),(\d+)\}", m.group(1))]
+    return None
+
+
+def mesh_axes_of(groups: Sequence[Sequence[int]], mesh_shape: dict[str, int], permute: bool) -> str:
+    """The mesh axes a collective's groups span ('data+fsdp'), '?' if none fits.
+    Device ids are positions in the mesh's flattened device array."""
+    names = list(mesh_shape)
+    sizes = [mesh_shape[n] for n in names]
+    coords = np.stack(np.unravel_index(np.arange(math.prod(sizes)), sizes), -1)
+    if permute:
+        varying = set()
+        for a, b in groups:
+            if a < len(coords) and b < len(coords):
+                varying |= {names[i] for i in np.nonzero(coords[a] != coords[b])[0]}
+        return "+".join(n for n in names if n in varying) or "?"
+    want = {frozenset(g) for g in groups if len(g) > 1}
+    if not want:
+        return "none"
+    live = [n for n, s in zip(names, sizes, strict=True) if s > 1]
+    for r in range(1, len(live) + 1):
+        for axes in itertools.combinations(live, r):
+            keep = [i for i, n in enumerate(names) if n not in axes]
+            found: dict[tuple[int, ...], set[int]] = defaultdict(set)
+            for i, c in enumerate(coords):
+                found[tuple(c[keep])].add(i)
+            if {frozenset(s) for s in found.values()} == want:
+                return "+".join(axes)
+    return "?"
+
+
+def analyse(text: str, mesh_shape: dict[str, int] | None = None) -> Analysis:
+    computations = parse(text)
+    runs, fused = weights(computations)
+    flops = 0.0
+    collectives: dict[str, dict[str, float]] = {
+        k: {"count": 0.0, "bytes": 0.0} for k in dict.fromkeys(KINDS.values())
+    }
+    by_axes: dict[str, dict[str, float]] = defaultdict(lambda: {"count": 0.0, "bytes": 0.0})
+    custom: list[str] = []
+    buffers: set[tuple[str, tuple[int, ...]]] = set()
+    traffic = 0.0
+    unknown = 0
+    for name, instrs in computations.items():
+        w = runs.get(name, 0.0)
+        if w == 0.0:
+            continue
+        for instr in instrs:
+            op = instr.opcode
+            if op == "dot":
+                flops += w * _dot_flops(instr)
+            elif op == "convolution":
+                flops += w * _conv_flops(instr)
+            elif op == "custom-call":
+                flops += w * _custom_flops(instr)
+                target = re.search(r'custom_call_target="([^"]+)"', instr.attributes)
+                if target and target.group(1) not in custom:
+                    custom.append(target.group(1))
+            elif op == "while" and not _TRIP.search(instr.attributes):
+                unknown += 1
+            if op in KINDS:
+                size = max(nbytes(instr.shape), nbytes(instr.operands))
+                if op.endswith("-start"):  # a tuple of (operands, results)
+                    size = max((_BYTES.get(t, 1) * math.prod(d) for t, d in arrays(instr.shape)),
+                               default=0.0)  # fmt: skip
+                kind = KINDS[op]
+                collectives[kind]["count"] += w
+                collectives[kind]["bytes"] += w * size
+                if mesh_shape:
+                    groups = _replica_groups(instr.attributes)
+                    permute = kind == "permute"
+                    axes = "?" if groups is None else mesh_axes_of(groups, mesh_shape, permute)
+                    by_axes[f"{kind} over {axes}"]["count"] += w
+                    by_axes[f"{kind} over {axes}"]["bytes"] += w * size
+            if name not in fused and op not in _NO_TRAFFIC:
+                buffers.update(arrays(instr.shape))
+                traffic += w * (nbytes(instr.shape) + nbytes(instr.operands))
+    return Analysis(
+        flops=flops,
+        collectives=collectives,
+        collectives_by_axes=dict(by_axes),
+        custom_calls=custom,
+        buffers=sorted(buffers),
+        hbm_bytes=traffic,
+        unknown_trip_counts=unknown,
+    )
+
+
+def dumps(analysis: Analysis) -> str:
+    return json.dumps(analysis.to_dict(), indent=1)
