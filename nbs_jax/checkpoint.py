@@ -10,11 +10,17 @@ Layout (one step directory per save, under `<workdir>/checkpoints/`):
 
 Parameters are their own item, so that inference restores them without
 knowing the optimizer, and a converted encoder is a checkpoint like any other.
+
+Reading a workdir or a checkpoint root takes the newest step that restores:
+a newer one whose files are unreadable is skipped with a warning (and left
+where it is: reading never moves or deletes anything). A step directory
+named explicitly is read or refused, never replaced by another.
 """
 
 from __future__ import annotations
 
 import logging
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -31,20 +37,52 @@ from nbs_jax.model.scan import layout_of, relayout
 CHECKPOINT_SUBDIR = "checkpoints"
 
 
-def find_checkpoint(path: str | Path) -> tuple[Path, int]:
-    """A workdir, a manager root, or a step directory -> (manager root, step)."""
+class CorruptCheckpoint(CheckpointError):
+    """A checkpoint's files cannot be read back (truncated, half-deleted, bad JSON)."""
+
+
+def checkpoint_steps(path: str | Path) -> tuple[Path, list[int], bool]:
+    """A workdir, a manager root, or a step directory -> (manager root, its
+    steps newest first, whether `path` named one step)."""
     p = Path(path).expanduser().resolve()
     if not p.exists():
         raise CheckpointError(f"checkpoint path does not exist: {p}")
     if (p / CHECKPOINT_SUBDIR).is_dir():
         p = p / CHECKPOINT_SUBDIR
     if (p / "params").is_dir() and p.name.isdigit():
-        return p.parent, int(p.name)
+        return p.parent, [int(p.name)], True
     steps = sorted(int(d.name) for d in p.iterdir() if d.is_dir() and d.name.isdigit())
     steps = [s for s in steps if (p / str(s) / "params").is_dir()]
     if not steps:
         raise CheckpointError(f"no checkpoint with a 'params' item found under {p}")
-    return p, steps[-1]
+    return p, steps[::-1], False
+
+
+def find_checkpoint(path: str | Path) -> tuple[Path, int]:
+    """A workdir, a manager root, or a step directory -> (manager root, newest step)."""
+    root, steps, _ = checkpoint_steps(path)
+    return root, steps[0]
+
+
+def newest_restorable(path: str | Path, load: Any) -> Any:
+    """`load(root, step)` of the newest step of `path` that is not corrupt
+    (`CorruptCheckpoint`), warning about each newer one; an explicit step
+    directory is not replaced."""
+    root, steps, explicit = checkpoint_steps(path)
+    skipped = []
+    for step in steps:
+        try:
+            result = load(root, step)
+        except CorruptCheckpoint as e:
+            if explicit:
+                raise
+            skipped.append(f"{step} ({e})")
+            print(f"warning: checkpoint {root / str(step)} does not restore: {e}", file=sys.stderr)
+            continue
+        if skipped:
+            print(f"warning: using checkpoint {root / str(step)} instead", file=sys.stderr)
+        return result
+    raise CheckpointError(f"no checkpoint under {root} restores: " + "; ".join(skipped))
 
 
 class _DropReadOnlyNotice(logging.Filter):
@@ -108,15 +146,18 @@ def save_checkpoint(
     return root / str(step)
 
 
-def load_config_from_checkpoint(path: str | Path) -> ConfigDict:
-    root, step = find_checkpoint(path)
+def _read_config(root: Path, step: int) -> ConfigDict:
     try:
         data = restore_items(root, step, config=ocp.args.JsonRestore())
     except Exception as e:  # orbax raises many types for a missing/corrupt item
         where = root / str(step)
-        raise CheckpointError(f"cannot read the config of checkpoint {where}: {e}") from e
-    config = config_from_dict(data["config"])
-    return config
+        raise CorruptCheckpoint(f"cannot read the config of checkpoint {where}: {e}") from e
+    return config_from_dict(data["config"])
+
+
+def load_config_from_checkpoint(path: str | Path) -> ConfigDict:
+    """The config of the newest checkpoint of `path` that reads."""
+    return newest_restorable(path, _read_config)
 
 
 def check_tree_matches(expected: Any, actual: Any, what: str) -> None:
@@ -153,14 +194,18 @@ def load_checkpoint(path: str | Path, config: ConfigDict | None = None) -> tuple
     that model's layer layout (scanned or unrolled, `nbs_jax.model.scan`)."""
     from nbs_jax.model import abstract_params  # model imports config; avoid a cycle
 
-    root, step = find_checkpoint(path)
-    config = config or load_config_from_checkpoint(path)
-    expected = nn.unbox(abstract_params(config))
-    try:
-        restored = restore_items(root, step, params=ocp.args.StandardRestore())
-    except Exception as e:
-        raise CheckpointError(f"cannot restore params from {root / str(step)}: {e}") from e
-    params = jax.tree.map(np.asarray, restored["params"])
-    params = relayout(params, layout_of(params), layout_of(expected))
-    check_tree_matches(expected, params, f"checkpoint {root / str(step)}")
-    return config, params
+    given = config
+
+    def load(root: Path, step: int) -> tuple[ConfigDict, Any]:
+        config = given or _read_config(root, step)
+        expected = nn.unbox(abstract_params(config))
+        try:
+            restored = restore_items(root, step, params=ocp.args.StandardRestore())
+        except Exception as e:
+            raise CorruptCheckpoint(f"cannot restore params from {root / str(step)}: {e}") from e
+        params = jax.tree.map(np.asarray, restored["params"])
+        params = relayout(params, layout_of(params), layout_of(expected))
+        check_tree_matches(expected, params, f"checkpoint {root / str(step)}")
+        return config, params
+
+    return newest_restorable(path, load)

@@ -290,10 +290,36 @@ def run(
     progress: bool = True,
     echo: Callable[[str], None] = print,
 ) -> DemoResult:
-    """Trains (or resumes) in `workdir`, then evaluates and writes the results."""
-    from nbs_jax.train.loop import train
+    """Trains (or resumes) in `workdir`, then evaluates and writes the results.
+    The workdir is locked for the whole run (nbs_jax.train.workdir_lock)."""
+    from nbs_jax.train.workdir_lock import workdir_lock
 
     workdir = Path(workdir).expanduser().resolve()
+    with workdir_lock(workdir):
+        return _run(workdir, minutes, config_path, overrides, progress, echo)
+
+
+def expected_minutes_line(seconds_per_step: float, steps: int, minutes: float) -> str:
+    """What the plan takes at the measured speed, and the --minutes that fits
+    the budget on this machine (the plan's steps scale with --minutes)."""
+    expected = seconds_per_step * steps / 60
+    fit = minutes * minutes / expected
+    return (
+        f"nbs demo: {seconds_per_step:.2f} s a step here: the {steps}-step plan takes about "
+        f"{expected:.0f} min on this machine; --minutes {fit:.1f} would fit {minutes:g} minutes"
+    )
+
+
+def _run(
+    workdir: Path,
+    minutes: float | None,
+    config_path: str,
+    overrides: Sequence[str],
+    progress: bool,
+    echo: Callable[[str], None],
+) -> DemoResult:
+    from nbs_jax.train.loop import train
+
     config = demo_config(workdir, minutes, config_path, overrides)
     if not progress:
         config.train.progress_bar = False
@@ -305,7 +331,12 @@ def run(
             f"nbs demo: training {config.name} for {steps} steps (~{config.demo.minutes:g} min "
             f"on 2 CPU cores) in {workdir}" + (f", resuming from step {done}" if done else "")
         )
-        state = train(config, workdir)
+        budget = float(config.demo.minutes)
+        state = train(
+            config,
+            workdir,
+            on_step_time=lambda s: echo(expected_minutes_line(s, steps, budget)),
+        )
         if int(state.step) < steps:
             echo(f"nbs demo: stopped at step {int(state.step)}; run it again to resume")
             return DemoResult({}, "", [], finished=False)

@@ -9,6 +9,16 @@ names the problem. The CLI prints these as one line instead of a traceback.
 class NbsError(Exception):
     """Base class for errors caused by user input rather than by a bug."""
 
+    exit_code = 2  # what the CLI exits with
+
+
+class WriteFailure(NbsError):
+    """Writing a checkpoint or a log failed (no space left, quota, read-only
+    disk): nothing done so far is lost, and rerunning the same command resumes.
+    The CLI exits with 75 (EX_TEMPFAIL: try again once the cause is gone)."""
+
+    exit_code = 75
+
 
 class ConfigError(NbsError):
     """A config file or override is invalid (unknown key, wrong type, ...)."""

@@ -177,34 +177,38 @@ def test_mono_mode_aligns_depth(dataset, tmp_path):
 def test_bad_inputs_name_the_file(dataset, predictions, tmp_path, capsys):
     data = f"middlebury:{dataset}"
     (predictions / "Beta" / "disp0Mine.pfm").unlink()
-    assert _run("--predictions", predictions, "--data", data) == 2
+    assert _run("--predictions", predictions, "--data", data, "--fail-fast") == 2
     assert "no prediction for scene 'Beta'" in capsys.readouterr().err
     out = tmp_path / "r.json"
-    assert _run("--predictions", predictions, "--data", data, "--skip-bad", "--out", out) == 0
+    # By default the scene is reported as it happens and at the end, never
+    # scored, and the exit code says that something failed.
+    assert _run("--predictions", predictions, "--data", data, "--out", out) == 1
+    err = capsys.readouterr().err
+    assert "skipped scene Beta" in err and "1 scenes could not be scored" in err
     result = json.loads(out.read_text())
     assert result["scenes"] == 1 and result["skipped"] == 1
     assert result["skipped_scenes"][0]["scene"] == "Beta"
     _assert_block(result["all"], ALPHA_ALL)
 
     io.write_pfm(predictions / "Beta.pfm", np.zeros((3, 3), np.float32))  # wrong size
-    assert _run("--predictions", predictions, "--data", data) == 2
+    assert _run("--predictions", predictions, "--data", data, "--fail-fast") == 2
     err = capsys.readouterr().err
     assert "Beta.pfm" in err and "3x3" in err and "3x2" in err
 
     (predictions / "Beta.pfm").write_bytes(b"Pf\n3 2\n-1.0\n\x00\x01")  # truncated
-    assert _run("--predictions", predictions, "--data", data) == 2
+    assert _run("--predictions", predictions, "--data", data, "--fail-fast") == 2
     assert "Beta.pfm" in capsys.readouterr().err
 
     io.write_pfm(predictions / "Beta.pfm", SCENES["Beta"]["pred"].astype(np.float32))
     np.save(predictions / "Beta.npy", SCENES["Beta"]["pred"])
-    assert _run("--predictions", predictions, "--data", data) == 2
+    assert _run("--predictions", predictions, "--data", data, "--fail-fast") == 2
     assert "several predictions for scene 'Beta'" in capsys.readouterr().err
     (predictions / "Beta.npy").unlink()
 
     (dataset / "Beta" / "disp0GT.pfm").write_bytes(b"garbage")  # unreadable ground truth
-    assert _run("--predictions", predictions, "--data", data) == 2
+    assert _run("--predictions", predictions, "--data", data, "--fail-fast") == 2
     assert "disp0GT.pfm" in capsys.readouterr().err
-    assert _run("--predictions", predictions, "--data", data, "--skip-bad", "--out", out) == 0
+    assert _run("--predictions", predictions, "--data", data, "--skip-bad", "--out", out) == 1
     assert json.loads(out.read_text())["skipped"] == 1
 
     assert _run("--predictions", tmp_path / "nowhere", "--data", data) == 2

@@ -192,3 +192,21 @@ def test_resolution_argument():
     assert _resolution("1988x2884") == (1988, 2884)
     with pytest.raises(ConfigError, match="not of the form HxW"):
         _resolution("native")
+
+
+def test_a_folder_with_one_bad_file_writes_every_good_pair(checkpoint, tmp_path, capsys):
+    for i, scene in enumerate(["s0", "s1", "s2"]):
+        write_pair(tmp_path / f"in/{scene}/im0.png", tmp_path / f"in/{scene}/im1.png", seed=i)
+    bad = tmp_path / "in/s1/im0.png"
+    bad.write_bytes(bad.read_bytes()[:40])  # a truncated PNG
+    out = tmp_path / "out"
+    argv = ["predict", "--checkpoint", checkpoint, str(tmp_path / "in"), "-o", str(out),
+            "--batch", "2"]  # fmt: skip
+    assert main(argv) == 1  # something failed
+    assert sorted(p.name for p in out.glob("*.pfm")) == ["s0.pfm", "s2.pfm"]
+    captured = capsys.readouterr()
+    assert "skipped s1" in captured.err and "1 of 3 pairs failed" in captured.err
+    assert re.search(r"s1: cannot read image .*s1/im0\.png", captured.err)
+    assert "wrote 2 pairs" in captured.out
+    # --fail-fast stops at the bad pair, as a plain error.
+    assert main([*argv, "--fail-fast", "-o", str(tmp_path / "fast")]) == 2

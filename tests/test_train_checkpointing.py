@@ -273,3 +273,144 @@ def test_init_from_moves_layers_between_layouts(tmp_path):
     # Stacking needs every layer of a stack.
     with pytest.raises(CheckpointError, match="select only some of the encoder's layers"):
         _Target(*SCANNED).load(checkpoint=str(tmp_path / "u"), parts=("encoder/block_00",))
+
+
+# --------------------------------------------------------------------------- bad disks, bad files
+
+
+def _saved_steps(tmp_path, steps, config=None):
+    """A workdir with toy training checkpoints at `steps`; (config, state, ckpt)."""
+    config = config or _config("checkpoint.async_save=False")
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), ("x",))
+    state = _toy_state(mesh, {"w": P(), "b": P()})
+    data = build_train_iterator(config)
+    ckpt = TrainCheckpointer(tmp_path, config)
+    for step in steps:
+        state = state.replace(
+            step=jax.device_put(jnp.asarray(step, jnp.int32), state.step.sharding)
+        )
+        ckpt.save(state, data, config, {})
+    ckpt.wait()
+    return config, state, ckpt
+
+
+def _abstract(state):
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state)
+
+
+def test_a_failed_write_mid_save_is_one_line_and_keeps_the_last_checkpoint(tmp_path, monkeypatch):
+    from nbs_jax.errors import WriteFailure
+
+    config, state, ckpt = _saved_steps(tmp_path, [2])
+    tmp = ckpt.root / "4.orbax-checkpoint-tmp-1797"
+
+    def disk_full(step, *args):
+        (tmp / "params").mkdir(parents=True)  # what orbax leaves while writing
+        raise ValueError(
+            f'RESOURCE_EXHAUSTED: Error writing local file "{tmp}/params/_sharding": '
+            "Failed writing: No space left on device"
+        )
+
+    monkeypatch.setattr(ckpt, "_save", disk_full)
+    later = state.replace(step=jax.device_put(jnp.asarray(4, jnp.int32), state.step.sharding))
+    with pytest.raises(WriteFailure) as failure:
+        ckpt.save(later, build_train_iterator(config), config, {})
+    message = str(failure.value)
+    assert f"no space left on device while saving checkpoint 4 to {ckpt.root}" in message
+    assert "the last complete checkpoint is 2" in message and "rerun the same command" in message
+    assert "\n" not in message and failure.value.exit_code == 75
+    assert not tmp.exists()  # the half-written save is gone
+    ckpt.close()  # closing after the failure raises nothing more
+    fresh = TrainCheckpointer(tmp_path, config)
+    step, restored, _ = fresh.restore_newest(
+        _abstract(state), _shardings(state), build_train_iterator(config)
+    )
+    assert step == 2
+    fresh.close()
+
+
+def test_a_save_that_cannot_fit_is_refused_before_writing(tmp_path, monkeypatch):
+    import shutil as shutil_module
+
+    from nbs_jax.errors import WriteFailure
+
+    config, state, ckpt = _saved_steps(tmp_path, [2])
+    usage = shutil_module.disk_usage(tmp_path)
+    monkeypatch.setattr(
+        "nbs_jax.train.checkpointer.shutil.disk_usage",
+        lambda path: usage._replace(free=1000),
+    )
+    later = state.replace(step=jax.device_put(jnp.asarray(4, jnp.int32), state.step.sharding))
+    with pytest.raises(WriteFailure, match="no space left on device .*0.0 MiB free.*checkpoint 4"):
+        ckpt.save(later, build_train_iterator(config), config, {})
+    assert sorted(p.name for p in ckpt.root.iterdir()) == ["2"]
+    ckpt.close()
+
+
+def test_a_write_failure_exits_75(monkeypatch):
+    from nbs_jax import cli
+    from nbs_jax.commands import info
+    from nbs_jax.errors import WriteFailure
+
+    def fail(args):
+        raise WriteFailure("no space left on device while saving checkpoint 4 to /x")
+
+    monkeypatch.setattr(info, "run", fail)
+    assert cli.main(["info", "--config", "nbs_tiny"]) == 75
+
+
+def test_a_truncated_newest_checkpoint_is_moved_aside_and_the_previous_one_resumes(
+    tmp_path, capsys
+):
+    config, state, ckpt = _saved_steps(tmp_path, [6, 8])
+    ckpt.close()
+    (tmp_path / "checkpoints" / "8" / "params" / "_sharding").write_text('{"trunc')
+    ckpt = TrainCheckpointer(tmp_path, config)
+    step, restored, meta = ckpt.restore_newest(
+        _abstract(state), _shardings(state), build_train_iterator(config)
+    )
+    assert step == 6 and meta["step"] == 6
+    names = sorted(p.name for p in ckpt.root.iterdir())
+    assert names[0] == "6" and names[1].startswith("8.corrupt-")  # kept, not deleted
+    assert "checkpoint 8 does not restore, moved aside" in capsys.readouterr().err
+    assert ckpt.latest_step() == 6
+    ckpt.close()
+
+
+def test_when_no_checkpoint_restores_the_error_says_so_and_deletes_nothing(tmp_path):
+    config, state, ckpt = _saved_steps(tmp_path, [6, 8])
+    ckpt.close()
+    for step in (6, 8):
+        (tmp_path / "checkpoints" / str(step) / "params" / "_sharding").write_text("{")
+    ckpt = TrainCheckpointer(tmp_path, config)
+    with pytest.raises(CheckpointError, match="no checkpoint under .* restores"):
+        ckpt.restore_newest(_abstract(state), _shardings(state), build_train_iterator(config))
+    assert len(list(ckpt.root.iterdir())) == 2  # both moved aside, both still there
+    ckpt.close()
+
+
+def test_a_checkpoint_of_another_model_is_an_error_not_a_corruption(tmp_path):
+    config, state, ckpt = _saved_steps(tmp_path, [6])
+    ckpt.close()
+    other = state.replace(params={"w": jnp.zeros((8, 5)), "b": state.params["b"]})
+    ckpt = TrainCheckpointer(tmp_path, config)
+    with pytest.raises(CheckpointError, match="does not fit this run's model"):
+        ckpt.restore_newest(_abstract(other), _shardings(state), build_train_iterator(config))
+    assert [p.name for p in ckpt.root.iterdir()] == ["6"]  # left in place
+    ckpt.close()
+
+
+def test_reading_a_workdir_uses_the_newest_good_checkpoint_read_only(tmp_path, capsys):
+    config = load_config("nbs_tiny", [*TINY_MODEL, "resolution=(28,56)"])
+    params = random_params(config)
+    for step in (1, 2):
+        save_checkpoint(tmp_path, step, params, config)
+    (tmp_path / "checkpoints" / "2" / "params" / "_METADATA").write_text("{")
+    _, loaded = load_checkpoint(tmp_path)
+    for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    err = capsys.readouterr().err
+    assert "checkpoint" in err and "2 does not restore" in err and "using checkpoint" in err
+    assert (tmp_path / "checkpoints" / "2").is_dir()  # reading moves nothing
+    with pytest.raises(CheckpointError):  # a step named explicitly is not replaced
+        load_checkpoint(tmp_path / "checkpoints" / "2")

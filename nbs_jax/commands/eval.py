@@ -18,6 +18,7 @@ from it.
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 from nbs_jax.errors import InputError
@@ -64,10 +65,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", metavar="FILE.json", help="write the results as JSON")
     parser.add_argument(
-        "--skip-bad",
+        "--fail-fast",
         action="store_true",
-        help="skip (and count) scenes with missing/corrupt files instead of stopping",
+        help="stop at the first scene that cannot be read or scored (default: report it as it "
+        "happens and in the summary, never score it, and exit 1 at the end)",
     )
+    parser.add_argument("--skip-bad", action="store_true", help="the default; kept for scripts")
     parser.add_argument(
         "--signed",
         action="store_true",
@@ -156,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
             if args.checkpoint
             else f"predictions:{args.predictions}"
         ),
-        skip_bad=args.skip_bad,
+        skip_bad=not args.fail_fast,
         records_path=None if args.out is None else runner.records_path_for(args.out),
         resume=args.resume,
         limit=args.limit,
@@ -168,4 +171,9 @@ def run(args: argparse.Namespace) -> int:
     print(runner.format_report(result, per_scene=not args.no_per_scene))
     if args.out:
         print(f"\nwrote {args.out} (per-scene records: {runner.records_path_for(args.out)})")
+    if result["skipped"]:
+        print(f"nbs eval: {result['skipped']} scenes could not be scored:", file=sys.stderr)
+        for s in result["skipped_scenes"]:
+            print(f"  {s['scene']} (#{s['index']}): {s['reason']}", file=sys.stderr)
+        return 1
     return 0

@@ -34,7 +34,8 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from collections.abc import Callable
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -42,7 +43,7 @@ import numpy as np
 from tqdm import tqdm
 
 from nbs_jax.config import parse_resolution
-from nbs_jax.errors import InputError
+from nbs_jax.errors import InputError, NbsError
 from nbs_jax.inference.pairs import PairFiles, find_calib, find_pairs, find_singles
 from nbs_jax.ops.attention import IMPLEMENTATIONS
 
@@ -76,6 +77,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "'blocked' above 16k joint tokens or with --resolution input (memory linear in tokens)",
     )
     parser.add_argument("--batch", type=int, default=1, help="pairs per compiled batch")
+    parser.add_argument(
+        "--fail-fast",
+        action="store_true",
+        help="stop at the first pair that cannot be read (default: report it, write the rest, "
+        "exit 1 at the end)",
+    )
     parser.add_argument("--mono", action="store_true", help="zero the right image (monocular)")
     lr = parser.add_argument_group(
         "left-right check (a second pass on the mirrored, swapped pair, in the same batch)"
@@ -261,6 +268,43 @@ def _resolution(text: str | None) -> tuple[int, int] | str | None:
     return INPUT if text.lower() == INPUT else parse_resolution(text)
 
 
+class _Readable:
+    """The pairs whose files read (images, calibration; left and right of one
+    size), as arrays, in order; the others are reported and skipped (or, with
+    `fail_fast`, raised). `pending` holds the pairs handed out whose
+    predictions have not been collected yet, oldest first."""
+
+    def __init__(self, calib_for: Callable, mono: bool, fail_fast: bool):
+        self.calib_for, self.mono, self.fail_fast = calib_for, mono, fail_fast
+        self.failed: list[tuple[PairFiles, str]] = []
+        self.pending: deque[PairFiles] = deque()
+
+    def _read(self, pair: PairFiles) -> tuple[np.ndarray, np.ndarray | None, object]:
+        from nbs_jax.data import io
+
+        left = io.read_image(pair.left)
+        right = None if self.mono else io.read_image(pair.right)
+        if right is not None and right.shape[:2] != left.shape[:2]:
+            raise InputError(
+                f"{pair.left} is {left.shape[1]}x{left.shape[0]} but {pair.right} is "
+                f"{right.shape[1]}x{right.shape[0]}"
+            )
+        return left, right, self.calib_for(pair)
+
+    def __call__(self, pairs: Iterable[PairFiles]) -> Iterator[tuple]:
+        for pair in pairs:
+            try:
+                inputs = self._read(pair)
+            except NbsError as e:
+                if self.fail_fast:
+                    raise
+                self.failed.append((pair, str(e)))
+                tqdm.write(f"nbs predict: skipped {pair.name}: {e}", file=sys.stderr)
+                continue
+            self.pending.append(pair)
+            yield inputs
+
+
 def run(args: argparse.Namespace) -> int:
     from nbs_jax.config import load_config
     from nbs_jax.inference import Predictor
@@ -295,23 +339,28 @@ def run(args: argparse.Namespace) -> int:
     )
     print(f"nbs predict: native {native}, {predictor.attention} attention", file=sys.stderr)
     start = time.perf_counter()
+    readable = _Readable(calib_for, args.mono, args.fail_fast)
     if stereo is not None:
         from nbs_jax.inference.rectify import iter_unrectified
 
-        views = ((pair.left, pair.right) for pair in pairs)
+        views = ((left, right) for left, right, _ in readable(pairs))
         results = iter_unrectified(
             predictor, views, stereo, alpha=args.rectify_alpha, mono=args.mono
         )
         write = _write_unrectified
     else:
-        inputs = ((pair.left, pair.right, calib_for(pair)) for pair in pairs)
-        results = predictor.iter_predictions(inputs, mono=args.mono)
+        results = predictor.iter_predictions(readable(pairs), mono=args.mono)
         write = _write
-    for pair, prediction in tqdm(
-        zip(pairs, results, strict=True), total=len(pairs), desc="nbs predict", unit="pair"
-    ):
-        write(out, pair, prediction, args)
+    written = 0
+    for prediction in tqdm(results, total=len(pairs), desc="nbs predict", unit="pair"):
+        write(out, readable.pending.popleft(), prediction, args)
+        written += 1
     seconds = time.perf_counter() - start
-    rate = len(pairs) / seconds
-    print(f"wrote {len(pairs)} pairs to {out} in {seconds:.1f} s ({rate:.2f} pairs/s)")
+    rate = written / seconds
+    print(f"wrote {written} pairs to {out} in {seconds:.1f} s ({rate:.2f} pairs/s)")
+    if readable.failed:
+        print(f"nbs predict: {len(readable.failed)} of {len(pairs)} pairs failed:", file=sys.stderr)
+        for pair, reason in readable.failed:
+            print(f"  {pair.name}: {reason}", file=sys.stderr)
+        return 1
     return 0

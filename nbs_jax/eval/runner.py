@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -412,6 +413,7 @@ def _evaluate_one(
     except NbsError as e:
         if not skip_bad:
             raise
+        tqdm.write(f"nbs eval: skipped scene {scene}: {e}", file=sys.stderr)
         return {"index": index, "scene": scene, "skipped": str(e)}
     return {"index": index, "scene": scene, "dataset": sample["meta"].get("dataset"), **scored}
 

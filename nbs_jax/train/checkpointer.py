@@ -20,10 +20,27 @@ layout (`model.scan_layers`, detected from the saved parameter names)
 restores in its own layout and is stacked or unstacked on the devices, so
 a run can switch layouts on resume. A multi-host run needs a filesystem that
 all hosts share (e.g. GCS or NFS).
+
+Nothing is lost to a bad disk or a bad file:
+
+- a write that fails (no space left, a quota, a read-only disk), during a
+  save or when an asynchronous save completes, becomes a `WriteFailure`
+  naming the checkpoint, the directory and the last complete checkpoint; the
+  half-written temporary directory is removed. A save that would not fit in
+  the free space (estimated from the last checkpoint's size) is refused
+  before anything is written.
+- a resume takes the newest checkpoint that restores (`restore_newest`): one
+  whose files are unreadable or truncated is moved aside to
+  `<step>.corrupt-<time>` (never deleted) with a warning, and the next older
+  one is tried. A checkpoint that reads fine but does not fit this run's
+  model or optimizer is an error, not a corruption: it is left in place.
 """
 
 from __future__ import annotations
 
+import errno
+import shutil
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -33,10 +50,10 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.sharding import NamedSharding, PartitionSpec
 
-from nbs_jax.checkpoint import CHECKPOINT_SUBDIR, manager, saved_tree
+from nbs_jax.checkpoint import CHECKPOINT_SUBDIR, CorruptCheckpoint, manager, saved_tree
 from nbs_jax.config import ConfigDict, config_to_dict
 from nbs_jax.data.pipeline import restore_args, save_args
-from nbs_jax.errors import CheckpointError, ConfigError
+from nbs_jax.errors import CheckpointError, ConfigError, WriteFailure
 from nbs_jax.model.scan import LayoutError, layout_of, relayout
 from nbs_jax.train import distributed
 from nbs_jax.train.state import TrainState, with_shardings
@@ -47,6 +64,41 @@ TRAIN_ITEMS = ("params", "opt_state", "data", "config", "meta")
 def _host_scalar_data(x: jax.Array) -> np.ndarray:
     """A replicated array's value, readable on every process."""
     return np.asarray(x.addressable_data(0))
+
+
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG, errno.EIO}
+_WRITE_MESSAGES = {  # substrings of orbax / tensorstore errors -> what failed
+    "no space left": "no space left on device",
+    "resource_exhausted": "no space left on device",
+    "quota": "disk quota exceeded",
+    "read-only file system": "read-only file system",
+    "file too large": "file too large",
+    "error writing": "a write failed",
+    "failed writing": "a write failed",
+}
+
+
+def write_failure_reason(error: BaseException) -> str | None:
+    """What failed, if `error` (or one it was raised from) is a failed write."""
+    while error is not None:
+        if isinstance(error, OSError) and error.errno in _WRITE_ERRNOS:
+            return {errno.ENOSPC: "no space left on device"}.get(
+                error.errno, error.strerror or "a write failed"
+            )
+        text = str(error).lower()
+        for needle, reason in _WRITE_MESSAGES.items():
+            if needle in text:
+                return reason
+        error = error.__cause__ or error.__context__
+    return None
+
+
+def _directory_bytes(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
+def _shapes(tree: Any) -> list[tuple[int, ...]]:
+    return sorted(tuple(x.shape) for x in jax.tree.leaves(tree) if hasattr(x, "shape"))
 
 
 def _replicated(value: np.ndarray, sharding: NamedSharding) -> jax.Array:
@@ -70,9 +122,49 @@ class TrainCheckpointer:
             enable_async_checkpointing=bool(c.async_save),
         )
         self.last_saved: int | None = self.manager.latest_step()
+        self._pending: int | None = None  # the step of a save that may still be writing
+        self._failed = False
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
+
+    def _complete_steps(self) -> list[int]:
+        """Steps whose directory is final (orbax renames a save into place
+        only once it is whole)."""
+        if not self.root.is_dir():
+            return []
+        return sorted(int(d.name) for d in self.root.iterdir() if d.is_dir() and d.name.isdigit())
+
+    def _write_failure(self, step: int, error: BaseException, reason: str) -> WriteFailure:
+        """The one-line error of a failed save of `step`, its temporary files removed."""
+        self._failed = True
+        for tmp in self.root.glob(f"{step}.orbax-checkpoint-tmp*"):
+            shutil.rmtree(tmp, ignore_errors=True)
+        done = [s for s in self._complete_steps() if s != step]
+        safe = (
+            f"the last complete checkpoint is {done[-1]} ({self.root / str(done[-1])})"
+            if done
+            else "no complete checkpoint exists yet"
+        )
+        return WriteFailure(
+            f"{reason} while saving checkpoint {step} to {self.root}; {safe}; free space "
+            "(or fix the disk) and rerun the same command to resume"
+        )
+
+    def _check_free_space(self, step: int) -> None:
+        """Refuses a save that the free space cannot hold, before writing anything."""
+        done = self._complete_steps()
+        if not done or jax.process_index() != 0:
+            return
+        need = _directory_bytes(self.root / str(done[-1]))
+        free = shutil.disk_usage(self.root).free
+        if need > free:
+            raise self._write_failure(
+                step,
+                OSError(errno.ENOSPC, "no space"),
+                f"no space left on device ({free / 2**20:.1f} MiB free, the last checkpoint "
+                f"took {need / 2**20:.1f} MiB)",
+            )
 
     def save(
         self,
@@ -89,6 +181,24 @@ class TrainCheckpointer:
             "time": time.time(),
             "process_count": jax.process_count(),
         }
+        self._check_free_space(step)
+        # An asynchronous save of an earlier step reports its failure when the
+        # next one starts.
+        earlier = self._pending if self.manager.is_saving_in_progress() else None
+        try:
+            self._save(step, state, data_iterator, config, meta)
+        except WriteFailure:
+            raise
+        except Exception as e:
+            failed = step if earlier is None else earlier
+            reason = write_failure_reason(e)
+            if reason is None:
+                raise
+            raise self._write_failure(failed, e, reason) from e
+        self._pending = step
+        self.last_saved = step
+
+    def _save(self, step, state, data_iterator, config, meta) -> None:
         self.manager.save(
             step,
             args=ocp.args.Composite(
@@ -100,7 +210,40 @@ class TrainCheckpointer:
             ),
             force=True,  # the loop decides when (checkpoint.every, the end, preemption)
         )
-        self.last_saved = step
+
+    def restore_newest(
+        self, abstract: TrainState, shardings: TrainState, data_iterator: Any
+    ) -> tuple[int, TrainState, dict[str, Any]] | None:
+        """(step, state, meta) of the newest checkpoint that restores, moving
+        corrupt newer ones aside (see the module doc); None without checkpoints."""
+        moved = []
+        for step in sorted(self.manager.all_steps(), reverse=True):
+            try:
+                state, meta = self.restore(step, abstract, shardings, data_iterator)
+            except CorruptCheckpoint as e:
+                moved.append(self._move_aside(step, e))
+                continue
+            return step, state, meta
+        if moved:
+            raise CheckpointError(
+                f"no checkpoint under {self.root} restores; moved aside (kept): " + "; ".join(moved)
+            )
+        return None
+
+    def _move_aside(self, step: int, error: CheckpointError) -> str:
+        directory = self.root / str(step)
+        aside = self.root / f"{step}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}"
+        if jax.process_index() == 0:
+            directory.rename(aside)
+        distributed.barrier(f"checkpoint-{step}-moved-aside")
+        self.manager.reload()
+        line = f"{directory} -> {aside.name}: {error}"
+        print(
+            f"warning: checkpoint {step} does not restore, moved aside to {aside} ({error}); "
+            "trying the previous one",
+            file=sys.stderr,
+        )
+        return line
 
     def restore(
         self,
@@ -119,9 +262,14 @@ class TrainCheckpointer:
                 f"{directory} is not a training checkpoint (no {', '.join(absent)}); to start a "
                 "new run from its parameters use init_from.checkpoint with a fresh workdir"
             )
+        try:
+            saved_params = saved_tree(directory / "params")
+            saved_opt = saved_tree(directory / "opt_state")
+        except CheckpointError as e:  # unreadable metadata: the files are damaged
+            raise CorruptCheckpoint(str(e)) from e
         # A checkpoint of the other layer layout (model.scan_layers) restores in
         # its own layout, sharded as the current one would be, then converts.
-        saved_layout = layout_of(saved_tree(directory / "params"))
+        saved_layout = layout_of(saved_params)
         run_layout = layout_of(abstract.params)
         try:
             target = relayout(with_shardings(abstract, shardings), run_layout, saved_layout)
@@ -130,6 +278,15 @@ class TrainCheckpointer:
                 f"{directory}: this run's model cannot take the checkpoint's layer layout ({e}); "
                 "was it saved with another model.depth?"
             ) from e
+        # What reads fine but does not fit this run is a mismatch, not damage.
+        if _shapes(saved_params) != _shapes(target.params) or _shapes(saved_opt) != _shapes(
+            target.opt_state
+        ):
+            raise CheckpointError(
+                f"{directory} does not fit this run's model or optimizer (its parameter or "
+                "optimizer-state shapes differ); was it written with another config? Use "
+                "another --workdir, or init_from.checkpoint for its parameters"
+            )
         try:
             restored = self.manager.restore(
                 step,
@@ -142,8 +299,10 @@ class TrainCheckpointer:
             )
         except CheckpointError:
             raise
-        except Exception as e:  # orbax raises many types for a missing/corrupt or mismatched item
-            raise CheckpointError(f"cannot restore the training state from {directory}: {e}") from e
+        except Exception as e:  # orbax raises many types for a missing or corrupt item
+            raise CorruptCheckpoint(
+                f"cannot restore the training state from {directory}: {e}"
+            ) from e
         meta = dict(restored["meta"])
         params, opt_state = restored["params"], restored["opt_state"]
         if saved_layout != run_layout:
@@ -164,8 +323,20 @@ class TrainCheckpointer:
         return state, meta
 
     def wait(self) -> None:
-        self.manager.wait_until_finished()
+        try:
+            self.manager.wait_until_finished()
+        except Exception as e:
+            reason = write_failure_reason(e)
+            if reason is None or self._pending is None:
+                raise
+            raise self._write_failure(self._pending, e, reason) from e
 
     def close(self) -> None:
-        self.manager.wait_until_finished()
-        self.manager.close()
+        try:
+            self.wait()
+        except WriteFailure:
+            if not self._failed:
+                raise
+        finally:
+            if not self._failed:
+                self.manager.close()

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,7 @@ from nbs_jax.train.checkpointer import TrainCheckpointer
 from nbs_jax.train.preemption import PreemptionWatcher
 from nbs_jax.train.state import TrainState, create_train_state, state_shardings
 from nbs_jax.train.step import make_train_step
+from nbs_jax.train.workdir_lock import workdir_lock
 from nbs_jax.train.writers import MetricWriter
 
 
@@ -109,11 +111,29 @@ class _Throughput:
         return out
 
 
-def train(config: ConfigDict, workdir: str | Path) -> TrainState:
-    """Trains to `train.steps` in `workdir` (resuming if it holds a checkpoint);
-    returns the final state. A SIGTERM or Ctrl-C saves the current step and
-    returns early."""
+# Steps timed after the first (compiling) one for `train`'s `on_step_time`.
+PROBE_STEPS = 10
+
+
+def train(
+    config: ConfigDict,
+    workdir: str | Path,
+    on_step_time: Callable[[float], None] | None = None,
+) -> TrainState:
+    """Trains to `train.steps` in `workdir` (resuming from its newest checkpoint
+    that restores); returns the final state. A SIGTERM or Ctrl-C saves the
+    current step and returns early. The workdir is locked for the run
+    (nbs_jax.train.workdir_lock): a second run on it stops at once.
+    `on_step_time(seconds)` is called once, with the mean time of the
+    PROBE_STEPS steps after the first (compiling) one."""
     workdir = Path(workdir).expanduser().resolve()
+    with workdir_lock(workdir, primary=jax.process_index() == 0):
+        return _train(config, workdir, on_step_time)
+
+
+def _train(
+    config: ConfigDict, workdir: Path, on_step_time: Callable[[float], None] | None
+) -> TrainState:
     primary = jax.process_index() == 0
     mesh = mesh_lib.make_mesh(config.mesh)
     rules = partitioning.logical_rules(config.mesh, mesh)
@@ -128,11 +148,11 @@ def train(config: ConfigDict, workdir: str | Path) -> TrainState:
     data_slice = partitioning.process_batch_slice(mesh, rules, int(config.train.batch_size))
     data = build_train_iterator(config, *data_slice)
     checkpoints = TrainCheckpointer(workdir, config)
-    start = checkpoints.latest_step()
     notes = [mesh_lib.describe(mesh), f"rules {rules}"]
     meta: dict[str, Any] = {"mesh": dict(mesh.shape)}
-    if start is not None:
-        state, saved_meta = checkpoints.restore(start, abstract, shardings, data)
+    restored = checkpoints.restore_newest(abstract, shardings, data)
+    if restored is not None:
+        start, state, saved_meta = restored
         notes.append(f"resumed from {checkpoints.root / str(start)}")
         meta["init_from"] = saved_meta.get("init_from")
     else:
@@ -205,8 +225,13 @@ def train(config: ConfigDict, workdir: str | Path) -> TrainState:
                 jax.block_until_ready(metrics)
                 writer.print(f"first step (compilation included): {time.perf_counter() - t0:.1f} s")
                 throughput.begin()
+                probe = (step, time.perf_counter())
             else:
                 throughput.step_done(data_wait)
+            if on_step_time is not None and step == probe[0] + PROBE_STEPS:
+                jax.block_until_ready(metrics)
+                on_step_time((time.perf_counter() - probe[1]) / PROBE_STEPS)
+                on_step_time = None
 
             if step % log_every == 0 or step == total:
                 drain()

@@ -16,6 +16,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from nbs_jax.errors import WriteFailure
+
 # Shown on the stdout line, in this order, when present.
 _LINE_KEYS = ("loss", "l1", "gm", "grad_norm", "lr/muon", "lr/adamw")
 
@@ -70,11 +72,18 @@ class MetricWriter:
             "step": int(step),
             **{k: (v if math.isfinite(v) else str(v)) for k, v in clean.items()},
         }
-        self._jsonl.write(json.dumps(record) + "\n")
-        if self._tb is not None:
-            for key, value in clean.items():
-                self._tb.add_scalar(key, value, step)
-            self._tb.flush()
+        try:
+            self._jsonl.write(json.dumps(record) + "\n")
+            if self._tb is not None:
+                for key, value in clean.items():
+                    self._tb.add_scalar(key, value, step)
+                self._tb.flush()
+        except OSError as e:
+            raise WriteFailure(
+                f"{e.strerror or e} while writing the metrics of step {step} to "
+                f"{Path(self._jsonl.name).parent}; the checkpoints are not affected: free space "
+                "and rerun the same command to resume"
+            ) from e
         shown = [k for k in _LINE_KEYS if k in clean] + [
             k for k in ("samples_per_s", "step_time_s") if k in clean
         ]
