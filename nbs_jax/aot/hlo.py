@@ -3,10 +3,11 @@
 XLA's `cost_analysis()` counts a loop body once, so for a scanned layer stack
 or Newton-Schulz's `fori_loop` it reports a fraction of the work. Here every
 computation is weighted by how often it runs: a while loop's body by its
-`known_trip_count` (the number XLA attaches to loops of static length), a
-fusion or call by its caller's count, and the branches of a conditional by
-1 / (number of branches) each (the scanned encoder's local/global `cond`:
-the mean of the two scopes, not their schedule's mix).
+`known_trip_count` (the number XLA attaches to loops of static length; where
+it is missing, the N of its condition `i < N`), a fusion or call by its
+caller's count, and the branches of a conditional by 1 / (number of
+branches) each (the scanned encoder's local/global `cond`: the mean of the
+two scopes, not their schedule's mix).
 
 - FLOPs: 2 x output elements x contracted size for every `dot`, the same for
   every `convolution` (kernel window x input features / groups), and the
@@ -158,10 +159,40 @@ def nbytes(shape: str) -> float:
     return sum(_BYTES.get(t, 1) * math.prod(d) for t, d in arrays(shape))
 
 
-def _callees(instr: Instruction) -> Iterator[tuple[str, float]]:
-    """(computation, runs per run of `instr`)."""
+def _condition_bound(instrs: Sequence[Instruction]) -> int | None:
+    """The N of a loop condition `i < N` (an integer constant compared LT), for
+    loops XLA gave no known_trip_count: counting from 0 by 1, as scans do."""
+    consts = [
+        int(m.group(1))
+        for i in instrs
+        if i.opcode == "constant" and (m := re.fullmatch(r"\s*(-?\d+)\s*", i.operands))
+        and re.match(r"[su](8|16|32|64)\[\]", i.shape)
+    ]  # fmt: skip
+    compares = [i for i in instrs if "direction=LT" in i.attributes]
+    return consts[0] if len(consts) == 1 and consts[0] > 0 and compares else None
+
+
+def _trip_count(instr: Instruction, computations: dict[str, list[Instruction]]) -> float | None:
     trip = _TRIP.search(instr.attributes)
-    times = float(trip.group(1)) if trip else 1.0
+    if trip:
+        return float(trip.group(1))
+    cond = re.search(r"\bcondition=%?([\w.\-]+)", instr.attributes)
+    if cond is None:
+        return None
+    instrs = list(computations.get(cond.group(1), []))
+    for i in list(instrs):  # the compare is often inside a fusion of the condition
+        for callee in re.findall(r"\bcalls=%?([\w.\-]+)", i.attributes):
+            instrs += computations.get(callee, [])
+    bound = _condition_bound(instrs)
+    return None if bound is None else float(bound)
+
+
+def _callees(
+    instr: Instruction, computations: dict[str, list[Instruction]]
+) -> Iterator[tuple[str, float]]:
+    """(computation, runs per run of `instr`)."""
+    trip = _trip_count(instr, computations) if instr.opcode == "while" else None
+    times = trip or 1.0
     for key, name in _CALLS.findall(instr.attributes):
         yield name, times if key in ("body", "condition") else 1.0
     branches = _BRANCHES.search(instr.attributes)
@@ -181,7 +212,7 @@ def weights(computations: dict[str, list[Instruction]]) -> tuple[dict[str, float
     for name, instrs in computations.items():
         out = []
         for instr in instrs:
-            callees = list(_callees(instr))
+            callees = list(_callees(instr, computations))
             if instr.opcode == "conditional" and not _BRANCHES.search(instr.attributes):
                 callees = [(c, 0.5) for c, _ in callees]
             if instr.opcode == "fusion":
@@ -355,7 +386,7 @@ def analyse(text: str, mesh_shape: dict[str, int] | None = None) -> Analysis:
                 target = re.search(r'custom_call_target="([^"]+)"', instr.attributes)
                 if target and target.group(1) not in custom:
                     custom.append(target.group(1))
-            elif op == "while" and not _TRIP.search(instr.attributes):
+            elif op == "while" and _trip_count(instr, computations) is None:
                 unknown += 1
             if op in KINDS:
                 size = max(nbytes(instr.shape), nbytes(instr.operands))

@@ -178,15 +178,20 @@ def report_one(
     config: ConfigDict,
     topo: Topology,
     mesh: jax.sharding.Mesh,
+    hlo_dir: str | Path | None = None,
 ) -> tuple[dict[str, Any], Any]:
     t0 = time.perf_counter()
     with jax.set_mesh(mesh):
         compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
+    text = compiled.as_text()
+    if hlo_dir is not None:
+        Path(hlo_dir).mkdir(parents=True, exist_ok=True)
+        (Path(hlo_dir) / f"{function}.hlo.txt").write_text(text)
     ndev = mesh.size
     chip = topo.chip
     memory = _memory(compiled)
-    analysis = hlo.analyse(compiled.as_text(), dict(mesh.shape))
+    analysis = hlo.analyse(text, dict(mesh.shape))
     ideal = ideal_flops(config, function)
     distributed = config.optim.muon.distributed and ndev > 1
     ns = ideal.newton_schulz / ndev if distributed else ideal.newton_schulz
@@ -235,18 +240,23 @@ def report_one(
 
 
 def compile_config(
-    config: ConfigDict, topology: str, functions=FUNCTIONS, save: str | Path | None = None
+    config: ConfigDict,
+    topology: str,
+    functions=FUNCTIONS,
+    save: str | Path | None = None,
+    hlo_dir: str | Path | None = None,
 ) -> list[dict[str, Any]]:
     """Every function of `functions` compiled for `topology`: one report row each.
     `save` writes the serialized train-step executable (pickle of
-    `jax.experimental.serialize_executable.serialize`)."""
+    `jax.experimental.serialize_executable.serialize`); `hlo_dir` receives each
+    function's optimized HLO text."""
     topo = parse(topology)
     config = _for_target(config)
     devs = devices(topo)
     mesh = mesh_lib.make_mesh(config.mesh, devs)
     rows = []
     for name, lowered in lower_all(config, mesh, functions).items():
-        row, compiled = report_one(name, lowered, config, topo, mesh)
+        row, compiled = report_one(name, lowered, config, topo, mesh, hlo_dir)
         rows.append(row)
         if save and name == "train_step":
             from jax.experimental.serialize_executable import serialize

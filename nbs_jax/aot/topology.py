@@ -118,12 +118,21 @@ def devices(topology: Topology | str) -> list[jax.Device]:
 
     dims = topo.dims if topo.chip.ndim == 3 else (*topo.dims, 1)
     bounds = tuple(min(2, d) for d in dims[:2]) + (1,)
-    desc = get_topology_desc(
-        topology_name=f"{topo.chip.libtpu_name or topo.chip.name}:{'x'.join(map(str, topo.dims))}",
-        platform="tpu",
-        chip_config_name=topo.chip.chip_config,
-        chips_per_host_bounds=bounds,
-        num_slices=1,
-        wrap=topo.wrap,
-    )
+    try:
+        desc = get_topology_desc(
+            topology_name=f"{topo.chip.libtpu_name or topo.chip.name}:"
+            + "x".join(map(str, topo.dims)),
+            platform="tpu",
+            chip_config_name=topo.chip.chip_config,
+            chips_per_host_bounds=bounds,
+            num_slices=1,
+            wrap=topo.wrap,
+        )
+    except jax.errors.JaxRuntimeError as e:
+        if "lockfile" in str(e):  # libtpu admits one process per host
+            raise ConfigError(
+                "libtpu is in use by another process on this host (one at a time: "
+                "/tmp/libtpu_lockfile); wait for it to finish"
+            ) from e
+        raise ConfigError(f"libtpu could not make the topology {topo.name}: {e}") from e
     return list(desc.devices)

@@ -36,6 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--json", action="store_true", help="one JSON object per function")
     parser.add_argument("--save", metavar="FILE", help="write the serialized train step here")
+    parser.add_argument("--hlo", metavar="DIR", help="write each function's optimized HLO here")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,7 +51,9 @@ def run(args: argparse.Namespace) -> int:
     topology.parse(args.topology)  # a bad name fails before the config loads
     topology.require_libtpu()
     config = load_config(args.config, args.overrides)
-    for row in report.compile_config(config, args.topology, functions, save=args.save):
+    for row in report.compile_config(
+        config, args.topology, functions, save=args.save, hlo_dir=args.hlo
+    ):
         if args.json:
             print(json.dumps(row))
         else:
