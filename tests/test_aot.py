@@ -113,7 +113,9 @@ def test_tiny_config_compiles_for_a_tpu_with_the_pallas_kernel():
     tokens = 2 * (1 + 4 + (112 // 14) * (224 // 14))  # joint tokens of a pair
     assert row["largest_square_buffer"] < tokens  # no (tokens x tokens) scores
     assert row["compile_s"] > 0 and row["roofline_step_s"] > 0
-    assert 0.8 < row["flops_ratio"] < 1.25, row["flops_ratio"]
+    # Above 1: the kernel pads each view's 133 tokens and the pair's 266 to
+    # whole 128-token blocks, and its cost estimate counts the padded work.
+    assert 0.8 < row["flops_ratio"] < 1.6, row["flops_ratio"]
     assert math.isfinite(row["mfu_bound"]) and 0 < row["mfu_bound"] <= 1
     plain = compiled("xla")  # the same forward materialises its global scores
     assert plain["attention_kernel"] is None and plain["largest_square_buffer"] == tokens

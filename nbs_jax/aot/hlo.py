@@ -136,6 +136,8 @@ def parse(text: str) -> dict[str, list[Instruction]]:
     for instrs in computations.values():  # operands by name -> their shapes
         shapes = {i.name: i.shape for i in instrs}
         for instr in instrs:
+            if instr.opcode in ("constant", "parameter"):
+                continue  # their "operands" are a value or an index
             resolved = []
             for operand in _top_level_split(instr.operands):
                 if _ARRAY.search(operand):  # printed with its shape
@@ -258,16 +260,56 @@ def _dot_flops(instr: Instruction) -> float:
     return 2.0 * math.prod(out[0][1]) * contracted
 
 
+def _window(attrs: str, key: str, n: int, default: int) -> list[int]:
+    m = re.search(rf"\b{key}=([-\d_x]+)", attrs)
+    if m is None:
+        return [default] * n
+    return [int(v) for v in m.group(1).split("x")]
+
+
+def _mean_taps(
+    length: int, size: int, lo: int, hi: int, stride: int, ldil: int, rdil: int
+) -> float:
+    """Kernel taps per output position that land on real (not padding, not
+    dilation-hole) input along one spatial dimension."""
+    span = (length - 1) * ldil + 1
+    out = (span + lo + hi - ((size - 1) * rdil + 1)) // stride + 1
+    if out < 1:
+        return 0.0
+    pos = np.arange(out)[:, None] * stride + np.arange(size)[None, :] * rdil - lo
+    real = (pos >= 0) & (pos < span) & (pos % ldil == 0)
+    return float(real.sum()) / out
+
+
 def _conv_flops(instr: Instruction) -> float:
+    """2 x output elements x (input features per group x kernel taps on real
+    input). XLA:TPU writes many dots as convolutions whose window slides over a
+    padded size-1 dimension (a broadcast): only one of its taps is real, so
+    taps are counted where they land on input, not over the window."""
     out, ins = arrays(instr.shape), arrays(instr.operands)
     labels = re.search(r"dim_labels=(\w+)_(\w+)->(\w+)", instr.attributes)
     if not out or len(ins) < 2 or labels is None:
         return 0.0
-    kernel_labels = labels.group(2)
-    kernel = ins[1][1]
-    # Kernel elements per output element: all kernel dims but the output features.
-    per_output = math.prod(n for n, lab in zip(kernel, kernel_labels, strict=False) if lab != "o")
-    return 2.0 * math.prod(out[0][1]) * per_output
+    lhs_labels, kernel_labels = labels.group(1), labels.group(2)
+    lhs, kernel = ins[0][1], ins[1][1]
+    spatial = sorted(c for c in lhs_labels if c.isdigit())
+    n = len(spatial)
+    size = _window(instr.attributes, "size", n, 1)
+    pads = re.search(r"\bpad=([-\d_x]+)", instr.attributes)
+    pad = (
+        [tuple(int(v) for v in p.split("_")) for p in pads.group(1).split("x")]
+        if pads
+        else [(0, 0)] * n
+    )
+    stride = _window(instr.attributes, "stride", n, 1)
+    ldil = _window(instr.attributes, "lhs_dilate", n, 1)
+    rdil = _window(instr.attributes, "rhs_dilate", n, 1)
+    taps = 1.0
+    for i, d in enumerate(spatial):
+        length = lhs[lhs_labels.index(d)]
+        taps *= _mean_taps(length, size[i], *pad[i], stride[i], ldil[i], rdil[i])
+    features = kernel[kernel_labels.index("i")] if "i" in kernel_labels else 1
+    return 2.0 * math.prod(out[0][1]) * features * taps
 
 
 def _custom_flops(instr: Instruction) -> float:
