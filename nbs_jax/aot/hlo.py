@@ -47,9 +47,11 @@ _CALLS = re.compile(
 _BRANCHES = re.compile(r"branch_computations=\{([^}]*)\}")
 _TRIP = re.compile(r'"known_trip_count"\s*:\s*\{\s*"n"\s*:\s*"?(\d+)')
 
-# Instructions that move no data of their own (control flow passes buffers).
+# Instructions that move no data of their own (control flow passes buffers;
+# an asynchronous copy's traffic is counted at its copy-done).
 _NO_TRAFFIC = {"parameter", "constant", "tuple", "get-tuple-element", "bitcast", "while",
-               "conditional", "call", "after-all", "partition-id", "replica-id"}  # fmt: skip
+               "conditional", "call", "after-all", "partition-id", "replica-id",
+               "copy-start"}  # fmt: skip
 
 KINDS = {
     "all-gather": "all-gather",
@@ -71,6 +73,7 @@ class Instruction:
     opcode: str
     operands: str  # the operands' shapes, space-separated (resolved by name)
     attributes: str  # the rest of the line
+    raw_operands: str = ""  # the operands as written (names)
 
 
 def _top_level_split(text: str) -> list[str]:
@@ -136,6 +139,7 @@ def parse(text: str) -> dict[str, list[Instruction]]:
     for instrs in computations.values():  # operands by name -> their shapes
         shapes = {i.name: i.shape for i in instrs}
         for instr in instrs:
+            instr.raw_operands = instr.operands
             if instr.opcode in ("constant", "parameter"):
                 continue  # their "operands" are a value or an index
             resolved = []
@@ -401,6 +405,69 @@ def mesh_axes_of(groups: Sequence[Sequence[int]], mesh_shape: dict[str, int], pe
     return "?"
 
 
+def _operand_names(instr: Instruction) -> list[str]:
+    names = []
+    for operand in _top_level_split(re.sub(r"/\*.*?\*/", "", instr.raw_operands)):
+        m = re.search(r"%?([\w.\-]+)\s*$", operand.strip())
+        names.append(m.group(1) if m else "")
+    return names
+
+
+def _read_of_param(
+    body: list[Instruction],
+    index: int,
+    full: float,
+    computations: dict[str, list[Instruction]],
+    depth: int = 0,
+) -> float:
+    """Bytes a fused computation reads of its parameter `index` (whole: `full`):
+    only the slices where every use is a dynamic-slice (or, inside a nested
+    fusion, such a use there), none where it is updated in place."""
+    name = next(
+        (i.name for i in body if i.opcode == "parameter" and i.operands.strip() == str(index)),
+        None,
+    )
+    uses = [i for i in body if name is not None and name in _operand_names(i)]
+    if not uses or depth > 4:
+        return full
+    read = 0.0
+    for use in uses:
+        if use.opcode == "dynamic-slice":
+            read += nbytes(use.shape)
+        elif use.opcode == "dynamic-update-slice" and _operand_names(use)[0] == name:
+            continue  # updated in place
+        elif use.opcode == "fusion":
+            callee = re.search(r"\bcalls=%?([\w.\-]+)", use.attributes)
+            inner = computations.get(callee.group(1), []) if callee else []
+            position = _operand_names(use).index(name)
+            read += _read_of_param(inner, position, full, computations, depth + 1)
+        else:
+            return full
+    return min(read, full)
+
+
+def _fused_traffic(instr: Instruction, computations: dict[str, list[Instruction]]) -> float:
+    """Bytes a fusion moves: each operand read whole, except one the fused
+    computation only slices (a scan step's layer of stacked parameters or
+    residuals: the slice is read) or updates in place, and the result
+    written whole, except an in-place dynamic-update-slice (the update is)."""
+    callee = re.search(r"\bcalls=%?([\w.\-]+)", instr.attributes)
+    body = computations.get(callee.group(1), []) if callee else []
+    if not body:
+        return nbytes(instr.shape) + nbytes(instr.operands)
+    shapes = re.findall(r"\S+\[[\d,]*\]\S*", instr.operands)
+    read = sum(
+        _read_of_param(body, index, nbytes(shape), computations)
+        for index, shape in enumerate(shapes)
+    )
+    root = body[-1]
+    written = nbytes(instr.shape)
+    if root.opcode == "dynamic-update-slice":
+        update = _operand_names(root)[1:2]
+        written = next((nbytes(i.shape) for i in body if update and i.name == update[0]), written)
+    return read + written
+
+
 def analyse(text: str, mesh_shape: dict[str, int] | None = None) -> Analysis:
     computations = parse(text)
     runs, fused = weights(computations)
@@ -446,7 +513,10 @@ def analyse(text: str, mesh_shape: dict[str, int] | None = None) -> Analysis:
                     by_axes[f"{kind} over {axes}"]["bytes"] += w * size
             if name not in fused and op not in _NO_TRAFFIC:
                 buffers.update(arrays(instr.shape))
-                traffic += w * (nbytes(instr.shape) + nbytes(instr.operands))
+                if op == "fusion":
+                    traffic += w * _fused_traffic(instr, computations)
+                else:
+                    traffic += w * (nbytes(instr.shape) + nbytes(instr.operands))
     return Analysis(
         flops=flops,
         collectives=collectives,
