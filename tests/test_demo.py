@@ -100,3 +100,11 @@ def test_demo_trains_evaluates_and_leaves_a_usable_checkpoint(tmp_path):
     h, w = predictor.resolution
     pair = np.zeros((h, w, 3), np.uint8)
     assert predictor(pair, pair).disparity.shape == (h, w)
+
+
+def test_the_expected_time_line_gives_the_minutes_that_fit():
+    # The plan's steps scale with --minutes, so the fit is budget^2 / expected.
+    line = demo.expected_minutes_line(0.87, 1800, 15.0)
+    assert "0.87 s a step" in line and "takes about 26 min" in line
+    assert "--minutes 8.6 would fit 15 minutes" in line
+    assert "--minutes 15.0 would fit" in demo.expected_minutes_line(0.5, 1800, 15.0)
