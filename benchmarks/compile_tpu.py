@@ -30,10 +30,12 @@ ROWS = {
     "stage1_v5p_replicated_ns": ("stage1_base", "v5p:4x4x4", REPLICATED_NS),
     "stage1_v5p_fsdp": ("stage1_base", "v5p:4x4x4", [*PALLAS, "mesh.data=1", "mesh.fsdp=-1"]),
     "stage1_v5p_blocked": ("stage1_base", "v5p:4x4x4", [*SCAN, "model.attention=blocked"]),
-    "stage1_v5e": ("stage1_base", "v5e:16x16", PALLAS),
+    # 256 chips and 128 pairs: data 128 x tensor 2 (heads split in two).
+    "stage1_v5e": ("stage1_base", "v5e:16x16", [*PALLAS, "mesh.data=128", "mesh.tensor=2"]),
     "stage2_1288_v5p": ("stage2_highres_1288x882", "v5p:4x4x4", PALLAS),
     "stage2_1610_v5p": ("stage2_highres_1610x1106", "v5p:4x4x4", PALLAS),
-    "stage2_1932_v5p": ("stage2_highres_1932x1330", "v5p:4x4x4", PALLAS),
+    # The config's 32 pairs over 64 chips: fsdp 8 (the config's) x data 4 x tensor 2.
+    "stage2_1932_v5p": ("stage2_highres_1932x1330", "v5p:4x4x4", [*PALLAS, "mesh.tensor=2"]),
     "stage2_polish_v5p": ("stage2_highres_polish_fp32", "v5p:4x4x4", PALLAS),
     "stage3_v5p": ("stage3_finetune", "v5p:4x4x4", PALLAS),
 }  # fmt: skip

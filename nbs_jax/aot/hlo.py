@@ -10,9 +10,10 @@ branches) each (the scanned encoder's local/global `cond`: the mean of the
 two scopes, not their schedule's mix).
 
 - FLOPs: 2 x output elements x contracted size for every `dot`, the same for
-  every `convolution` (kernel window x input features / groups), and the
-  `flops` of a custom call's cost estimate where it carries one (a Pallas
-  kernel); elementwise work is not counted.
+  every `convolution` (input features x the kernel taps that land on real
+  input), and the `flops` of a custom call's cost estimate where it carries
+  one (the Pallas forward kernel; its backward kernels have none and are
+  counted from their shapes); elementwise work is not counted.
 - Collectives: count and bytes by kind (all-gather, reduce-scatter,
   all-reduce, all-to-all, permute), the bytes being the larger of the
   operand and the result (what a device sends or receives), and by the mesh
@@ -316,9 +317,23 @@ def _conv_flops(instr: Instruction) -> float:
     return 2.0 * math.prod(out[0][1]) * features * taps
 
 
+# Pallas TPU flash attention's backward kernels carry no cost estimate: FLOPs
+# per (B, H, Lq, Lk, D) of the matmuls each runs (dK/dV: S = QK^T, dV = P^T dO,
+# dP = dO V^T, dK = dS^T Q; dQ: S, dP, dQ = dS K), 2 per multiply-add.
+_FLASH_BACKWARD = {"flash_mha_bwd_dkv": 8.0, "flash_mha_bwd_dq": 6.0}
+
+
 def _custom_flops(instr: Instruction) -> float:
     m = re.search(r'"flops"\s*:\s*"?(\d+)', instr.attributes)
-    return float(m.group(1)) if m else 0.0
+    if m:
+        return float(m.group(1))
+    for prefix, per in _FLASH_BACKWARD.items():
+        if instr.name.startswith(prefix):
+            shapes = arrays(instr.operands)
+            if len(shapes) >= 2 and len(shapes[0][1]) == 4:
+                (b, h, lq, d), lk = shapes[0][1], shapes[1][1][2]
+                return per * b * h * lq * lk * d
+    return 0.0
 
 
 @dataclasses.dataclass
