@@ -38,7 +38,9 @@ Nothing is lost to a bad disk or a bad file:
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import logging
 import shutil
 import sys
 import time
@@ -93,6 +95,28 @@ def write_failure_reason(error: BaseException) -> str | None:
     return None
 
 
+class _QuietWriteFailures(logging.Filter):
+    """orbax's writer threads log a failed write (and what fails after it in
+    the same temporary save) as ERRORs with tracebacks before the save raises;
+    `TrainCheckpointer` turns that into one line, so those records go."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = record.getMessage()
+        failed_write = write_failure_reason(Exception(text)) or ".orbax-checkpoint-tmp" in text
+        return not ("raised an exception" in text and failed_write)
+
+
+_QUIET = _QuietWriteFailures()
+
+
+def _quiet_write_failures() -> None:
+    """On the absl logger and on every root handler (records of orbax's own
+    loggers reach the root's handlers without passing the absl logger)."""
+    for target in (logging.getLogger("absl"), *logging.getLogger().handlers):
+        if _QUIET not in target.filters:
+            target.addFilter(_QUIET)
+
+
 def _directory_bytes(path: Path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
@@ -115,6 +139,7 @@ class TrainCheckpointer:
             raise ConfigError(
                 f"checkpoint.every and checkpoint.keep must be >= 1, got {c.every}, {c.keep}"
             )
+        _quiet_write_failures()
         self.root = Path(workdir).expanduser().resolve() / CHECKPOINT_SUBDIR
         self.manager = manager(
             self.root,
@@ -138,6 +163,8 @@ class TrainCheckpointer:
     def _write_failure(self, step: int, error: BaseException, reason: str) -> WriteFailure:
         """The one-line error of a failed save of `step`, its temporary files removed."""
         self._failed = True
+        with contextlib.suppress(Exception):  # its writer threads stop before the cleanup
+            self.manager.wait_until_finished()
         for tmp in self.root.glob(f"{step}.orbax-checkpoint-tmp*"):
             shutil.rmtree(tmp, ignore_errors=True)
         done = [s for s in self._complete_steps() if s != step]
@@ -159,8 +186,12 @@ class TrainCheckpointer:
         need = _directory_bytes(self.root / str(done[-1]))
         free = shutil.disk_usage(self.root).free
         if need > free:
+            # An earlier asynchronous save that never completed ran out first.
+            unfinished = self._pending is not None and any(
+                self.root.glob(f"{self._pending}.orbax-checkpoint-tmp*")
+            )
             raise self._write_failure(
-                step,
+                self._pending if unfinished else step,
                 OSError(errno.ENOSPC, "no space"),
                 f"no space left on device ({free / 2**20:.1f} MiB free, the last checkpoint "
                 f"took {need / 2**20:.1f} MiB)",
@@ -181,6 +212,14 @@ class TrainCheckpointer:
             "time": time.time(),
             "process_count": jax.process_count(),
         }
+        if self._pending is not None and not self.manager.is_saving_in_progress():
+            try:  # an asynchronous save that failed since: name it, not this one
+                self.manager.check_for_errors()
+            except Exception as e:
+                reason = write_failure_reason(e)
+                if reason is None:
+                    raise
+                raise self._write_failure(self._pending, e, reason) from e
         self._check_free_space(step)
         # An asynchronous save of an earlier step reports its failure when the
         # next one starts.
