@@ -270,7 +270,7 @@ def _resolution(text: str | None) -> tuple[int, int] | str | None:
 
 class _Readable:
     """The pairs whose files read (images, calibration; left and right of one
-    size), as arrays, in order; the others are reported and skipped (or, with
+    size), in order; the others are reported and skipped (or, with
     `fail_fast`, raised). `pending` holds the pairs handed out whose
     predictions have not been collected yet, oldest first."""
 
@@ -289,7 +289,8 @@ class _Readable:
                 f"{pair.left} is {left.shape[1]}x{left.shape[0]} but {pair.right} is "
                 f"{right.shape[1]}x{right.shape[0]}"
             )
-        return left, right, self.calib_for(pair)
+        # The paths go on, so that the predictor's own errors name the files.
+        return pair.left, None if self.mono else pair.right, self.calib_for(pair)
 
     def __call__(self, pairs: Iterable[PairFiles]) -> Iterator[tuple]:
         for pair in pairs:
@@ -339,7 +340,8 @@ def run(args: argparse.Namespace) -> int:
     )
     print(f"nbs predict: native {native}, {predictor.attention} attention", file=sys.stderr)
     start = time.perf_counter()
-    readable = _Readable(calib_for, args.mono, args.fail_fast)
+    # One pair is a plain error; a folder keeps going past a bad pair.
+    readable = _Readable(calib_for, args.mono, args.fail_fast or len(pairs) == 1)
     if stereo is not None:
         from nbs_jax.inference.rectify import iter_unrectified
 
