@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
 import math
 import re
 from collections import defaultdict
@@ -214,7 +213,6 @@ def weights(computations: dict[str, list[Instruction]]) -> tuple[dict[str, float
     runs: dict[str, float] = defaultdict(float)
     fused: set[str] = set()
     runs["ENTRY"] = 1.0
-    seen = {"ENTRY"}
     edges: dict[str, list[tuple[str, float]]] = {}
     for name, instrs in computations.items():
         out = []
@@ -226,20 +224,18 @@ def weights(computations: dict[str, list[Instruction]]) -> tuple[dict[str, float
                 fused.update(c for c, _ in callees)
             out.extend(callees)
         edges[name] = out
-    indegree: dict[str, int] = defaultdict(int)
+    pending: dict[str, int] = defaultdict(int)  # callers not yet ordered
     for callees in edges.values():
         for c, _ in callees:
-            indegree[c] += 1
-    # Kahn's order from the entry (the call graph is a DAG).
+            pending[c] += 1
+    # Kahn's order from the entry (the call graph is a DAG): callers first.
     queue, order = ["ENTRY"], []
-    pending = dict(indegree)
     while queue:
         name = queue.pop()
         order.append(name)
         for c, _ in edges.get(name, []):
             pending[c] -= 1
-            if pending[c] == 0 and c not in seen:
-                seen.add(c)
+            if pending[c] == 0:
                 queue.append(c)
     for name in order:
         for c, w in edges.get(name, []):
@@ -541,7 +537,3 @@ def analyse(text: str, mesh_shape: dict[str, int] | None = None) -> Analysis:
         hbm_bytes=traffic,
         unknown_trip_counts=unknown,
     )
-
-
-def dumps(analysis: Analysis) -> str:
-    return json.dumps(analysis.to_dict(), indent=1)
