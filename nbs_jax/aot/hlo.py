@@ -31,7 +31,6 @@ import math
 import re
 from collections import defaultdict
 from collections.abc import Iterator, Sequence
-from typing import Any
 
 import numpy as np
 
@@ -349,9 +348,6 @@ class Analysis:
             (d[-1] for t, d in self.buffers if t[0] in "fb" and len(d) >= 2 and d[-1] == d[-2]),
             default=0,
         )
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
 
 _MESH_GROUPS = re.compile(r"replica_groups=mesh\[([^\]]*)\]\s*\{([^}]*)\}")
