@@ -44,8 +44,9 @@ ROWS = {
 def run_row(name: str, functions: str, out: Path) -> list[dict]:
     config, topo, overrides = ROWS[name]
     sets = [a for o in overrides for a in ("--set", o)]
+    hlo = out.parent / "hlo" / name  # kept, so a better reader can re-read a row
     cmd = [sys.executable, "-m", "nbs_jax", "compile", "--config", config, "--topology", topo,
-           *sets, "--functions", functions, "--json"]  # fmt: skip
+           *sets, "--functions", functions, "--json", "--hlo", str(hlo)]  # fmt: skip
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode:

@@ -59,6 +59,21 @@ def test_conditional_branches_count_half_each():
     assert analysis.flops == pytest.approx(0.5 * 2 * 4 * 16 * 16)
 
 
+def test_conditional_branches_of_a_static_schedule_count_by_it():
+    """A scan over constant flags (the encoder's local/global schedule): each
+    branch counts as often as the flags take it, here the matmul 1 step of 4."""
+    x, w = jnp.ones((4, 16)), jnp.ones((16, 16))
+
+    def f(x, w):
+        def step(c, flag):
+            return jax.lax.cond(flag, lambda c: jnp.tanh(c @ w), lambda c: c * 2, c), None
+
+        return jax.lax.scan(step, x, jnp.asarray([True, False, False, False]))[0]
+
+    analysis = hlo.analyse(_compiled_text(f, x, w))
+    assert analysis.flops == pytest.approx(2 * 4 * 16 * 16)
+
+
 def test_collectives_are_named_by_mesh_axes():
     mesh = Mesh(np.asarray(jax.devices()[:8]).reshape(2, 4), ("data", "fsdp"))
     x = jax.ShapeDtypeStruct((8, 64), jnp.float32, sharding=NamedSharding(mesh, P("data", "fsdp")))

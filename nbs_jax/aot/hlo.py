@@ -5,15 +5,17 @@ or Newton-Schulz's `fori_loop` it reports a fraction of the work. Here every
 computation is weighted by how often it runs: a while loop's body by its
 `known_trip_count` (the number XLA attaches to loops of static length; where
 it is missing, the N of its condition `i < N`), a fusion or call by its
-caller's count, and the branches of a conditional by 1 / (number of
-branches) each (the scanned encoder's local/global `cond`: the mean of the
-two scopes, not their schedule's mix).
+caller's count, and the branches of a conditional by how often each is
+taken: where the branch index is a loop step's element of a constant the
+loop carries (the scanned encoder's local/global flags), by the constant's
+counts; otherwise 1 / (number of branches) each.
 
 - FLOPs: 2 x output elements x contracted size for every `dot`, the same for
   every `convolution` (input features x the kernel taps that land on real
   input), and the `flops` of a custom call's cost estimate where it carries
-  one (the Pallas forward kernel; its backward kernels have none and are
-  counted from their shapes); elementwise work is not counted.
+  one (Pallas flash attention's forward); the Pallas attention kernels
+  without one (flash's backward, splash's forward and backward) are counted
+  from their shapes; elementwise work is not counted.
 - Collectives: count and bytes by kind (all-gather, reduce-scatter,
   all-reduce, all-to-all, permute), the bytes being the larger of the
   operand and the result (what a device sends or receives), and by the mesh
@@ -192,10 +194,102 @@ def _trip_count(instr: Instruction, computations: dict[str, list[Instruction]]) 
     return None if bound is None else float(bound)
 
 
+# Ops that pass a branch index through unchanged in value.
+_PASS_THROUGH = {"convert", "bitcast", "reshape", "copy", "bitcast-convert"}
+
+
+def _constant_values(instr: Instruction) -> list[int] | None:
+    """The integers of a 1-D integer or pred constant: '{0, 1, 0}' -> [0, 1, 0]."""
+    if instr.opcode != "constant" or not re.match(r"(pred|[su]\d+)\[\d+\]", instr.shape):
+        return None
+    text = instr.raw_operands.strip()
+    if not (text.startswith("{") and text.endswith("}")):
+        return None
+    words = [w.strip() for w in text[1:-1].split(",") if w.strip()]
+    table = {"true": 1, "false": 0}
+    try:
+        return [table[w] if w in table else int(w) for w in words]
+    except ValueError:
+        return None
+
+
+def _trace(
+    name: str,
+    computation: str,
+    computations: dict[str, list[Instruction]],
+    frames: list[tuple[str, Instruction]],
+) -> tuple[Instruction, str] | None:
+    """The instruction that makes the value `name`, looking through ops that
+    pass it on unchanged and through fusions (into the fused root, and from a
+    fused parameter back to the fusion's operand); with the computation it
+    is in. `frames` holds the fusions entered and not yet left."""
+    by_name = {i.name: i for i in computations.get(computation, [])}
+    node = by_name.get(name)
+    while node is not None:
+        if node.opcode in _PASS_THROUGH:
+            node = by_name.get(_operand_names(node)[0])
+        elif node.opcode == "fusion" and (
+            callee := re.search(r"\bcalls=%?([\w.\-]+)", node.attributes)
+        ):
+            frames.append((computation, node))
+            computation = callee.group(1)
+            by_name = {i.name: i for i in computations.get(computation, [])}
+            node = computations[computation][-1] if computations.get(computation) else None
+        elif node.opcode == "parameter" and frames:
+            computation, fusion = frames.pop()
+            by_name = {i.name: i for i in computations[computation]}
+            node = by_name.get(_operand_names(fusion)[int(node.raw_operands)])
+        else:
+            return node, computation
+    return None
+
+
+def _branch_frequencies(
+    instr: Instruction,
+    computation: str,
+    computations: dict[str, list[Instruction]],
+    loops: dict[str, tuple[str, Instruction]],
+) -> list[float] | None:
+    """The fraction of a loop's steps that take each branch of `instr`, where
+    the branch index is a step's element of a constant (a scan over a static
+    schedule: the encoder's local/global flags), held in the loop body or
+    carried into it; None where the index cannot be traced to one, or the
+    constant is not one element per step."""
+    branches = _BRANCHES.search(instr.attributes)
+    if branches is None or computation not in loops:
+        return None
+    n = len([b for b in branches.group(1).split(",") if b.strip()])
+    frames: list[tuple[str, Instruction]] = []
+    found = _trace(_operand_names(instr)[0], computation, computations, frames)
+    if found is None or found[0].opcode != "dynamic-slice":
+        return None
+    found = _trace(_operand_names(found[0])[0], found[1], computations, frames)
+    if found is not None and found[0].opcode == "get-tuple-element" and found[1] in loops:
+        # Carried by the loop: the loop's initial tuple holds it.
+        caller, loop = loops[found[1]]
+        element = re.search(r"index=(\d+)", found[0].attributes)
+        init = _trace(_operand_names(loop)[0], caller, computations, [])
+        if element is None or init is None or init[0].opcode != "tuple":
+            return None
+        operands = _operand_names(init[0])
+        if int(element.group(1)) >= len(operands):
+            return None
+        found = _trace(operands[int(element.group(1))], caller, computations, [])
+    values = None if found is None else _constant_values(found[0])
+    if not values or len(values) != _trip_count(loops[computation][1], computations):
+        return None
+    # Out-of-range indices run the last branch, as XLA's conditional does.
+    picks = [v if 0 <= v < n else n - 1 for v in values]
+    return [picks.count(b) / len(picks) for b in range(n)]
+
+
 def _callees(
-    instr: Instruction, computations: dict[str, list[Instruction]]
+    instr: Instruction,
+    computations: dict[str, list[Instruction]],
+    frequencies: list[float] | None = None,
 ) -> Iterator[tuple[str, float]]:
-    """(computation, runs per run of `instr`)."""
+    """(computation, runs per run of `instr`); a conditional's branches by
+    `frequencies` where known, else 1 / (number of branches) each."""
     trip = _trip_count(instr, computations) if instr.opcode == "while" else None
     times = trip or 1.0
     for key, name in _CALLS.findall(instr.attributes):
@@ -203,8 +297,8 @@ def _callees(
     branches = _BRANCHES.search(instr.attributes)
     if branches:
         names = [b.strip().lstrip("%") for b in branches.group(1).split(",") if b.strip()]
-        for name in names:
-            yield name, 1.0 / len(names)
+        for b, name in enumerate(names):
+            yield name, frequencies[b] if frequencies else 1.0 / len(names)
 
 
 def weights(computations: dict[str, list[Instruction]]) -> tuple[dict[str, float], set[str]]:
@@ -213,10 +307,19 @@ def weights(computations: dict[str, list[Instruction]]) -> tuple[dict[str, float
     fused: set[str] = set()
     runs["ENTRY"] = 1.0
     edges: dict[str, list[tuple[str, float]]] = {}
+    loops = {  # a while body -> (its caller, the while)
+        body.group(1): (caller, instr)
+        for caller, instrs in computations.items()
+        for instr in instrs
+        if instr.opcode == "while" and (body := re.search(r"\bbody=%?([\w.\-]+)", instr.attributes))
+    }
     for name, instrs in computations.items():
         out = []
         for instr in instrs:
-            callees = list(_callees(instr, computations))
+            frequencies = None
+            if instr.opcode == "conditional":
+                frequencies = _branch_frequencies(instr, name, computations, loops)
+            callees = list(_callees(instr, computations, frequencies))
             if instr.opcode == "conditional" and not _BRANCHES.search(instr.attributes):
                 callees = [(c, 0.5) for c, _ in callees]
             if instr.opcode == "fusion":
@@ -312,22 +415,37 @@ def _conv_flops(instr: Instruction) -> float:
     return 2.0 * math.prod(out[0][1]) * features * taps
 
 
-# Pallas TPU flash attention's backward kernels carry no cost estimate: FLOPs
-# per (B, H, Lq, Lk, D) of the matmuls each runs (dK/dV: S = QK^T, dV = P^T dO,
-# dP = dO V^T, dK = dS^T Q; dQ: S, dP, dQ = dS K), 2 per multiply-add.
-_FLASH_BACKWARD = {"flash_mha_bwd_dkv": 8.0, "flash_mha_bwd_dq": 6.0}
+# Pallas TPU attention kernels that carry no cost estimate, counted from their
+# shapes: FLOPs per (B, H, Lq, Lk, D), 2 per multiply-add of the matmuls each
+# runs. Forward: S = QK^T, O = PV. Flash's backward is two kernels (dK/dV: S,
+# dV = P^T dO, dP = dO V^T, dK = dS^T Q; dQ: S, dP, dQ = dS K); splash's fused
+# dkv kernel also computes dQ (its outputs include the (B, kv blocks, H, Lq,
+# D) partial dQ), its unfused one does not.
+_KERNEL_FLOPS = {
+    "flash_mha_bwd_dkv": 8.0,
+    "flash_mha_bwd_dq": 6.0,
+    "splash_mha_fwd": 4.0,
+    "splash_mha_dq": 6.0,
+    "splash_mha_dkv": 8.0,
+}
+_FUSED_DQ = 2.0  # splash's fused dkv kernel: dQ = dS K on top of the dK/dV kernel
 
 
 def _custom_flops(instr: Instruction) -> float:
     m = re.search(r'"flops"\s*:\s*"?(\d+)', instr.attributes)
     if m:
         return float(m.group(1))
-    for prefix, per in _FLASH_BACKWARD.items():
-        if instr.name.startswith(prefix):
-            shapes = arrays(instr.operands)
-            if len(shapes) >= 2 and len(shapes[0][1]) == 4:
-                (b, h, lq, d), lk = shapes[0][1], shapes[1][1][2]
-                return per * b * h * lq * lk * d
+    for prefix, per in _KERNEL_FLOPS.items():
+        if not instr.name.startswith(prefix):
+            continue
+        # q and k are the first two rank-4 float operands, (B, H, L, D).
+        shapes = [d for t, d in arrays(instr.operands) if t.startswith(("f", "bf")) and len(d) == 4]
+        if len(shapes) < 2:
+            return 0.0
+        (b, h, lq, d), lk = shapes[0], shapes[1][2]
+        if prefix == "splash_mha_dkv" and any(len(d) == 5 for _, d in arrays(instr.shape)):
+            per += _FUSED_DQ
+        return per * b * h * lq * lk * d
     return 0.0
 
 

@@ -35,8 +35,9 @@ shape. They agree numerically, forward and backward (tests/test_attention.py):
   when tracing).
 - "cudnn": `jax.nn.dot_product_attention(implementation="cudnn")`, the
   FlashAttention kernel on NVIDIA GPUs (fp16/bf16 only).
-- "pallas_tpu": the Pallas TPU FlashAttention kernel
-  (`jax.experimental.pallas.ops.tpu.flash_attention`), TPU only.
+- "pallas_tpu": the Pallas TPU splash-attention kernel
+  (`jax.experimental.pallas.ops.tpu.splash_attention`) with its fused
+  backward, TPU only.
 - "pallas_gpu": the Pallas Triton FlashAttention kernel
   (`jax.experimental.pallas.ops.gpu.attention.mha`), GPU only.
 
@@ -368,28 +369,17 @@ def _require_backend(name: str) -> None:
 TPU_LANES = 128
 
 
-def _tpu_interpreted(fn: AttentionFn) -> AttentionFn:
-    """`fn` with every Pallas TPU kernel it traces, backward ones included, in
-    interpret mode. The mode is a context read when a pallas_call is traced,
-    and a custom_vjp's backward is traced later, outside any `with` around the
-    forward call, hence a custom_vjp of our own that re-enters it."""
-    from jax.experimental.pallas import tpu as pltpu
-
-    @jax.custom_vjp
-    def run(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-        with pltpu.force_tpu_interpret_mode():
-            return fn(q, k, v)
-
-    def forward(q: jax.Array, k: jax.Array, v: jax.Array):
-        with pltpu.force_tpu_interpret_mode():
-            return jax.vjp(fn, q, k, v)  # the vjp function is a pytree of residuals
-
-    def backward(vjp_fn, cotangent: jax.Array):
-        with pltpu.force_tpu_interpret_mode():
-            return vjp_fn(cotangent)
-
-    run.defvjp(forward, backward)
-    return run
+def _tpu_block(n: int, block_size: int) -> int:
+    """The largest multiple of 128 up to `block_size` whose padding of `n`
+    tokens adds at most 1/32 of the tokens to the 128-aligned length: big
+    blocks run the kernel faster, padding costs FLOPs that grow with its
+    square (NBS-L at 966x546: a view's 2696 tokens take 256-blocks (2816), a
+    pair's 5392 take 512-blocks (5632, not 5504: 43 x 128))."""
+    aligned = -(-n // TPU_LANES) * TPU_LANES
+    for block in range(min(block_size, aligned), 0, -TPU_LANES):
+        if 32 * (-(-n // block) * block - aligned) <= aligned:
+            return block
+    raise AssertionError("the 128 block always fits")
 
 
 def pallas_tpu_attention(
@@ -397,29 +387,39 @@ def pallas_tpu_attention(
     k: jax.Array,
     v: jax.Array,
     *,
-    block_size: int = TPU_LANES,
+    block_size: int = 512,
     interpret: bool = False,
 ) -> jax.Array:
-    """The Pallas TPU FlashAttention kernel on (B, N, H, D) inputs.
+    """The Pallas TPU splash-attention kernel on (B, N, H, D) inputs, with
+    its fused backward (one kernel for dQ, dK and dV).
 
-    The kernel wants (B, H, N, D), key blocks that are multiples of 128 and
-    divide the key length, and a head_dim of at most 128 or a multiple of 128.
-    So queries and keys are padded with zeros to a multiple of `block_size`
-    (a multiple of 128; NBS's 2 * (1 + R + h * w) tokens are never one), padded
-    keys are masked out through the kernel's segment ids (real keys segment 0,
-    padded ones 1, every query 0) and padded query rows are cut off; a head_dim
-    above 128 that is not a multiple of it is zero-padded (zeros change no
-    logit and add output columns that are cut off). The scale is head_dim**-0.5
-    of the real head_dim, the kernel's `sm_scale`. Gradients are the kernel's
-    own backward kernels (dK/dV and dQ).
+    Splash rather than `pallas.ops.tpu.flash_attention`: flash's backward is
+    two kernels (dK/dV, then dQ) that each recompute the scores, 14 FLOPs per
+    (B, H, Lq, Lk, D) against the fused kernel's 10, which is 4/18 of the
+    attention's training FLOPs (forward 4 + remat's forward 4 + backward).
 
-    `interpret=True` runs the kernel in Pallas TPU interpret mode
-    (`pltpu.force_tpu_interpret_mode`), which works on CPU; without it, a
-    program lowered for anything but a TPU raises a ConfigError (checked at
-    trace time against `target_platforms()`: a mesh of TPU topology devices on
-    a CPU host compiles the real kernel through Mosaic).
+    The kernel wants (H, N, D) per example (vmapped over B), blocks that are
+    multiples of 128 and divide the sequence, and queries scaled beforehand.
+    So queries and keys are padded with zeros to a multiple of the block (at
+    most `block_size`, a multiple of 128; NBS's 2 * (1 + R + h * w) tokens are
+    never one), padded keys are masked out through segment ids (real keys
+    segment 0, padded ones 1, every query 0) and padded query rows are cut
+    off; a head_dim above 128 that is not a multiple of it is zero-padded
+    (zeros change no logit and add output columns that are cut off). The scale
+    is head_dim**-0.5 of the real head_dim.
+
+    `interpret=True` runs the kernel in Pallas TPU interpret mode, which
+    works on CPU; without it, a program lowered for anything but a TPU raises
+    a ConfigError (checked at trace time against `target_platforms()`: a mesh
+    of TPU topology devices on a CPU host compiles the real kernel through
+    Mosaic).
     """
-    from jax.experimental.pallas.ops.tpu import flash_attention as tpu_flash
+    from jax.experimental.pallas.ops.tpu.splash_attention import (
+        splash_attention_kernel as splash,
+    )
+    from jax.experimental.pallas.ops.tpu.splash_attention import (
+        splash_attention_mask as splash_mask,
+    )
 
     if block_size % TPU_LANES:
         raise ConfigError(f"pallas_tpu block_size must be a multiple of 128, got {block_size}")
@@ -427,41 +427,37 @@ def pallas_tpu_attention(
         _require_backend("pallas_tpu")
     b, nq, h, d = q.shape
     nk = k.shape[1]
-    # Equal, 128-aligned blocks no larger than the padded lengths.
-    block_q = min(block_size, -(-nq // TPU_LANES) * TPU_LANES)
-    block_k = min(block_size, -(-nk // TPU_LANES) * TPU_LANES)
+    block_q, block_k = _tpu_block(nq, block_size), _tpu_block(nk, block_size)
     lq, lk = -(-nq // block_q) * block_q, -(-nk // block_k) * block_k
     dp = d if d <= TPU_LANES else -(-d // TPU_LANES) * TPU_LANES
-    blocks = tpu_flash.BlockSizes(
+    blocks = splash.BlockSizes(
         block_q=block_q,
-        block_k_major=block_k,
-        block_k=block_k,
-        block_b=1,
-        block_q_major_dkv=block_q,
-        block_k_major_dkv=block_k,
-        block_k_dkv=block_k,
+        block_kv=block_k,
+        block_kv_compute=block_k,
         block_q_dkv=block_q,
-        block_k_major_dq=block_k,
-        block_k_dq=block_k,
-        block_q_dq=block_q,
+        block_kv_dkv=block_k,
+        block_kv_dkv_compute=block_k,
+        use_fused_bwd_kernel=True,
     )
-
-    def kernel(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-        segment_ids = None
-        if lk != nk:
-            segment_ids = tpu_flash.SegmentIds(
-                q=jnp.zeros((b, lq), jnp.int32),
-                kv=jnp.broadcast_to((jnp.arange(lk) >= nk).astype(jnp.int32), (b, lk)),
-            )
-        return tpu_flash.flash_attention(
-            q, k, v, segment_ids=segment_ids, sm_scale=d**-0.5, block_sizes=blocks
+    kernel = splash.make_splash_mha(
+        splash_mask.MultiHeadMask([splash_mask.FullMask((lq, lk))] * h),
+        block_sizes=blocks,
+        head_shards=1,
+        q_seq_shards=1,
+        interpret=interpret,
+    )
+    segment_ids = None
+    if lk != nk:
+        segment_ids = splash.SegmentIds(
+            q=jnp.zeros((lq,), jnp.int32), kv=(jnp.arange(lk) >= nk).astype(jnp.int32)
         )
 
+    q = q * jnp.asarray(d**-0.5, q.dtype)
     q, k, v = (x.swapaxes(1, 2) for x in (q, k, v))  # (B, H, N, D)
     q = _pad_axis(_pad_axis(q, 2, lq), 3, dp)
     k = _pad_axis(_pad_axis(k, 2, lk), 3, dp)
     v = _pad_axis(_pad_axis(v, 2, lk), 3, dp)
-    out = (_tpu_interpreted(kernel) if interpret else kernel)(q, k, v)
+    out = jax.vmap(lambda q, k, v: kernel(q, k, v, segment_ids=segment_ids))(q, k, v)
     return out[:, :, :nq, :d].swapaxes(1, 2)
 
 
