@@ -24,6 +24,13 @@ from pathlib import Path
 SCAN = ["model.scan_layers=true"]
 PALLAS = [*SCAN, "model.attention=pallas_tpu"]
 REPLICATED_NS = [*PALLAS, "optim.muon.distributed=false"]
+# At the paper's global batch of 128 pairs (stage 2's configs train 64 or 32).
+B128 = ["train.batch_size=128"]
+# Past the paper: the final config at 2870x1988 and 3836x2156 (multiples of
+# the 14-pixel patch), its 32 pairs with each pair's tokens split over a
+# sequence axis of 2: fsdp 8 x data 4 x sequence 2. Blocked attention: the
+# Pallas kernels do not run under the sequence axis (nbs_jax.model.sequence_parallel).
+SEQUENCE = [*SCAN, "model.attention=blocked", "mesh.data=4", "mesh.sequence=2"]
 # name -> (config, topology, overrides). The configs' global batch is 128 pairs.
 ROWS = {
     "stage1_v5p": ("stage1_base", "v5p:4x4x4", PALLAS),
@@ -32,12 +39,16 @@ ROWS = {
     "stage1_v5p_blocked": ("stage1_base", "v5p:4x4x4", [*SCAN, "model.attention=blocked"]),
     # 256 chips and 128 pairs: data 128 x tensor 2 (heads split in two).
     "stage1_v5e": ("stage1_base", "v5e:16x16", [*PALLAS, "mesh.data=128", "mesh.tensor=2"]),
-    "stage2_1288_v5p": ("stage2_highres_1288x882", "v5p:4x4x4", PALLAS),
-    "stage2_1610_v5p": ("stage2_highres_1610x1106", "v5p:4x4x4", PALLAS),
-    # The config's 32 pairs over 64 chips: fsdp 8 (the config's) x data 4 x tensor 2.
-    "stage2_1932_v5p": ("stage2_highres_1932x1330", "v5p:4x4x4", [*PALLAS, "mesh.tensor=2"]),
-    "stage2_polish_v5p": ("stage2_highres_polish_fp32", "v5p:4x4x4", PALLAS),
+    "stage2_1288_v5p": ("stage2_highres_1288x882", "v5p:4x4x4", [*PALLAS, *B128]),
+    "stage2_1610_v5p": ("stage2_highres_1610x1106", "v5p:4x4x4", [*PALLAS, *B128]),
+    # 128 pairs over 64 chips: the config's fsdp 8 x data 8.
+    "stage2_1932_v5p": ("stage2_highres_1932x1330", "v5p:4x4x4", [*PALLAS, *B128]),
+    "stage2_polish_v5p": ("stage2_highres_polish_fp32", "v5p:4x4x4", [*PALLAS, *B128]),
     "stage3_v5p": ("stage3_finetune", "v5p:4x4x4", PALLAS),
+    "stage2_2870_v5p": ("stage2_highres_1932x1330", "v5p:4x4x4",
+                        [*SEQUENCE, "resolution=(1988,2870)"]),
+    "stage2_3836_v5p": ("stage2_highres_1932x1330", "v5p:4x4x4",
+                        [*SEQUENCE, "resolution=(2156,3836)"]),
 }  # fmt: skip
 
 

@@ -35,7 +35,7 @@ def test_topology_names():
 
 
 def _compiled_text(fn, *args, **jit):
-    return jax.jit(fn, **jit).lower(*args).compile().as_text()
+    return hlo.compiled_text(jax.jit(fn, **jit).lower(*args).compile())
 
 
 def test_flops_count_loop_bodies_by_their_trip_count():
@@ -61,17 +61,18 @@ def test_conditional_branches_count_half_each():
 
 def test_conditional_branches_of_a_static_schedule_count_by_it():
     """A scan over constant flags (the encoder's local/global schedule): each
-    branch counts as often as the flags take it, here the matmul 1 step of 4."""
+    branch counts as often as the flags take it, here the matmul 3 steps of
+    24 (a constant that `as_text()` would elide)."""
     x, w = jnp.ones((4, 16)), jnp.ones((16, 16))
 
     def f(x, w):
         def step(c, flag):
             return jax.lax.cond(flag, lambda c: jnp.tanh(c @ w), lambda c: c * 2, c), None
 
-        return jax.lax.scan(step, x, jnp.asarray([True, False, False, False]))[0]
+        return jax.lax.scan(step, x, jnp.asarray([True, False, False, False, False, False] * 4))[0]
 
     analysis = hlo.analyse(_compiled_text(f, x, w))
-    assert analysis.flops == pytest.approx(2 * 4 * 16 * 16)
+    assert analysis.flops == pytest.approx(4 * 2 * 4 * 16 * 16)
 
 
 def test_collectives_are_named_by_mesh_axes():

@@ -33,6 +33,7 @@ import math
 import re
 from collections import defaultdict
 from collections.abc import Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -65,6 +66,21 @@ KINDS = {
     "collective-permute": "permute",
     "collective-permute-start": "permute",
 }
+
+
+def compiled_text(compiled: Any) -> str:
+    """The optimized HLO of a `jax.stages.Compiled`, with every constant
+    printed whole: `as_text()` elides arrays past a few elements as '{...}',
+    and the encoder's per-layer schedule is one such constant."""
+    try:
+        from jaxlib import _hlo  # jaxlib's HLO bindings: no public path to the print options
+
+        (module,) = compiled.runtime_executable().hlo_modules()
+    except (ImportError, AttributeError, ValueError):  # then the elided text
+        return compiled.as_text()
+    options = _hlo.HloPrintOptions()
+    options.print_large_constants = True
+    return module.to_string(options)
 
 
 @dataclasses.dataclass

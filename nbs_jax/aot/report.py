@@ -184,7 +184,7 @@ def report_one(
     with jax.set_mesh(mesh):
         compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
-    text = compiled.as_text()
+    text = hlo.compiled_text(compiled)
     if hlo_dir is not None:
         Path(hlo_dir).mkdir(parents=True, exist_ok=True)
         (Path(hlo_dir) / f"{function}.hlo.txt").write_text(text)
