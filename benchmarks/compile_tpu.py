@@ -60,9 +60,10 @@ def run_row(name: str, functions: str, out: Path) -> list[dict]:
            *sets, "--functions", functions, "--json", "--hlo", str(hlo)]  # fmt: skip
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode:
-        print(proc.stderr[-4000:], file=sys.stderr)
-        raise SystemExit(f"{name}: nbs compile failed ({proc.returncode})")
+    if proc.returncode:  # a failed row is reported, and the next one runs
+        print(f"{name}: nbs compile failed ({proc.returncode}):\n{proc.stderr[-4000:]}",
+              file=sys.stderr, flush=True)  # fmt: skip
+        return []
     rows = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
     for r in rows:
         r.update(row=name, command=" ".join(cmd[1:]), wall_s=time.perf_counter() - t0)
@@ -77,6 +78,12 @@ def table(rows: list[dict]) -> str:
             "| roofline ms | MFU bound | compile s |")  # fmt: skip
     lines = [head, "|" + "---|" * 10]
     for r in rows:
+        if "error" in r:  # the compiler ran out of HBM
+            need = "?" if r["peak_gib"] is None else f"{r['peak_gib']:.1f}"
+            lines.append(f"| {r.get('row', r['config'])} | {r['function']} | {r['topology']} | "
+                         f"{need} / {r['hbm_per_chip_gib']:.0f} | NO | | | | | "
+                         f"{r['compile_s']:.0f} |")  # fmt: skip
+            continue
         coll = sum(c["bytes"] for c in r["collectives"].values()) / 1024**3
         lines.append(
             f"| {r.get('row', r['config'])} | {r['function']} | {r['topology']} | "

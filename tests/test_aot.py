@@ -135,3 +135,18 @@ def test_tiny_config_compiles_for_a_tpu_with_the_pallas_kernel():
     assert math.isfinite(row["mfu_bound"]) and 0 < row["mfu_bound"] <= 1
     plain = compiled("xla")  # the same forward materialises its global scores
     assert plain["attention_kernel"] is None and plain["largest_square_buffer"] == tokens
+
+
+def test_out_of_memory_messages_give_the_bytes_needed():
+    from nbs_jax.aot.report import hbm_needed
+
+    gib = 1024**3
+    message = (
+        "RESOURCE_EXHAUSTED: Ran out of memory on HBM, the total memory required for HLO "
+        "temporaries (51.96G) exceeds available HBM (15.75G)."
+    )
+    assert hbm_needed(message) == pytest.approx(51.96 * gib)
+    assert hbm_needed("Used 20.81G of 15.48G hbm. Exceeded hbm capacity") == pytest.approx(
+        20.81 * gib
+    )
+    assert hbm_needed("RESOURCE_EXHAUSTED: something else") is None

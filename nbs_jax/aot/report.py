@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pickle
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -172,6 +173,46 @@ def _xla_cost(compiled: Any) -> dict[str, float]:
     return {"flops": float(cost.get("flops", 0.0)), "bytes": float(cost.get("bytes accessed", 0.0))}
 
 
+# XLA:TPU's wordings: "... memory required for HLO temporaries (51.96G)
+# exceeds available HBM (15.75G)" and "Used 20.81G of 15.48G hbm".
+_USED = re.compile(r"(?:required for [^(]*\(|Used )([\d.]+)([KMGT]?)")
+_UNITS = {"": 1, "K": 1024, "M": 1024**2, "G": GIB, "T": 1024 * GIB}
+
+
+def hbm_needed(message: str) -> float | None:
+    """Bytes per device that XLA:TPU's out-of-memory error says the program
+    needs (at least: temporaries alone, in one wording), None if it does not
+    say."""
+    m = _USED.search(message)
+    return float(m.group(1)) * _UNITS[m.group(2)] if m else None
+
+
+def _does_not_fit(
+    function: str,
+    config: ConfigDict,
+    topo: Topology,
+    mesh: jax.sharding.Mesh,
+    message: str,
+    compile_s: float,
+) -> dict[str, Any]:
+    """The row of a program that the compiler refused for want of HBM."""
+    needed = hbm_needed(message)
+    return {
+        "function": function,
+        "config": config.name,
+        "topology": topo.name,
+        "chips": topo.chips,
+        "devices": mesh.size,
+        "mesh": dict(mesh.shape),
+        "attention": config.model.attention,
+        "hbm_per_chip_gib": topo.chip.hbm_per_device / GIB,
+        "peak_gib": None if needed is None else needed / GIB,
+        "fits": False,
+        "error": next((x for x in message.splitlines() if "hbm" in x), message.splitlines()[0]),
+        "compile_s": compile_s,
+    }
+
+
 def report_one(
     function: str,
     lowered: Any,
@@ -181,8 +222,13 @@ def report_one(
     hlo_dir: str | Path | None = None,
 ) -> tuple[dict[str, Any], Any]:
     t0 = time.perf_counter()
-    with jax.set_mesh(mesh):
-        compiled = lowered.compile()
+    try:
+        with jax.set_mesh(mesh):
+            compiled = lowered.compile()
+    except jax.errors.JaxRuntimeError as e:
+        if "RESOURCE_EXHAUSTED" not in str(e):
+            raise
+        return _does_not_fit(function, config, topo, mesh, str(e), time.perf_counter() - t0), None
     compile_s = time.perf_counter() - t0
     text = hlo.compiled_text(compiled)
     if hlo_dir is not None:
@@ -258,7 +304,7 @@ def compile_config(
     for name, lowered in lower_all(config, mesh, functions).items():
         row, compiled = report_one(name, lowered, config, topo, mesh, hlo_dir)
         rows.append(row)
-        if save and name == "train_step":
+        if save and name == "train_step" and compiled is not None:
             from jax.experimental.serialize_executable import serialize
 
             Path(save).write_bytes(pickle.dumps(serialize(compiled)))
@@ -277,6 +323,14 @@ def _size(n: float) -> str:
 
 
 def format_row(row: dict[str, Any]) -> str:
+    if "error" in row:
+        needed = "" if row["peak_gib"] is None else f"needs >= {_gib(row['peak_gib'])} of "
+        return (
+            f"== {row['function']}: {row['config']} on {row['topology']} ({row['devices']} "
+            f"devices, mesh {row['mesh']}, attention {row['attention']}): DOES NOT FIT, "
+            f"{needed}{_gib(row['hbm_per_chip_gib'])} GiB per chip (after "
+            f"{row['compile_s']:.0f} s)\n  {row['error']}"
+        )
     lines = [
         f"== {row['function']}: {row['config']} on {row['topology']} ({row['devices']} devices, "
         f"mesh {row['mesh']}, attention {row['attention']}), compiled in {row['compile_s']:.1f} s",
