@@ -36,6 +36,8 @@ ROWS = {
     "stage1_v5p": ("stage1_base", "v5p:4x4x4", PALLAS),
     "stage1_v5p_replicated_ns": ("stage1_base", "v5p:4x4x4", REPLICATED_NS),
     "stage1_v5p_fsdp": ("stage1_base", "v5p:4x4x4", [*PALLAS, "mesh.data=1", "mesh.fsdp=-1"]),
+    "stage1_v5p_fsdp_replicated_ns": ("stage1_base", "v5p:4x4x4",
+                                      [*REPLICATED_NS, "mesh.data=1", "mesh.fsdp=-1"]),
     "stage1_v5p_blocked": ("stage1_base", "v5p:4x4x4", [*SCAN, "model.attention=blocked"]),
     # 256 chips and 128 pairs: data 128 x tensor 2 (heads split in two).
     "stage1_v5e": ("stage1_base", "v5e:16x16", [*PALLAS, "mesh.data=128", "mesh.tensor=2"]),

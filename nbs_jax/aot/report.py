@@ -46,7 +46,14 @@ from nbs_jax.train.step import make_eval_step, make_train_step
 FUNCTIONS = ("train_step", "eval_step", "forward")
 
 # Custom-call targets of the attention kernels this project can lower to.
-KERNEL_TARGETS = ("tpu_custom_call", "__cudnn$fmha", "triton_kernel_call", "nbs_jax_fused")
+# (A Pallas Triton kernel compiles to "__gpu$xla.gpu.triton" for XLA:GPU.)
+KERNEL_TARGETS = (
+    "tpu_custom_call",
+    "__cudnn$fmha",
+    "triton_kernel_call",
+    "__gpu$xla.gpu.triton",
+    "nbs_jax_fused",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,6 +177,8 @@ def _memory(compiled: Any) -> dict[str, float]:
 def _xla_cost(compiled: Any) -> dict[str, float]:
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    if not cost:  # XLA:GPU's deviceless executables have none
+        return {"flops": 0.0, "bytes": 0.0}
     return {"flops": float(cost.get("flops", 0.0)), "bytes": float(cost.get("bytes accessed", 0.0))}
 
 
