@@ -1,6 +1,5 @@
 """CPU attention implementations on NBS-L's shapes at 966x546, fp32.
 
-    python -m nbs_jax.kernels.build                 # once, for "fused_cpu"
     python benchmarks/attention_cpu.py
     python benchmarks/attention_cpu.py --candidates fused_cpu,rows --repeats 5
 
@@ -20,8 +19,13 @@ as the attention calls (median of their calls too), which cancels most of
 the noise of a shared machine. "max abs diff" is against "xla" on the same
 inputs.
 
-"fused_cpu" is the compiled kernel (nbs_jax/kernels) when its library is
-built; otherwise it is "rows", and the table says so. The glibc malloc tuning
+"fused_cpu" is the compiled kernel (nbs_jax/kernels), built on first use if
+it is not in the cache yet (a few seconds, before anything is timed), with
+the widest instruction set this CPU runs, or $NBS_KERNELS_ISA's (the header
+says which); without a compiler it is "rows", and the table says so.
+The header also says what "auto" runs on each shape here, by the calibration
+(nbs_jax.kernels.calibration: measured once per CPU and kernel build, then
+cached; timed before the table's rounds too). The glibc malloc tuning
 (nbs_jax/_malloc.py) is applied before jax is imported, as `nbs` does.
 """
 
@@ -55,19 +59,25 @@ def main() -> None:
     import numpy as np
 
     from nbs_jax import kernels
+    from nbs_jax.kernels import calibration
     from nbs_jax.ops.attention import get_attention, xla_attention
 
-    kernel = kernels.available()
+    kernel = kernels.available()  # builds it on first use, before any timing
     print(f"CPU: {cpu_model()} ({os.cpu_count()} cores); load average {os.getloadavg()}")
     print(
         f"jax {jax.__version__}, malloc tuned: {applied()}; fused_cpu kernel: "
         + (
-            f"{kernels.variant()} ({kernels.library_path()})"
+            f"{kernels.isa()} of {','.join(kernels.isas())} ({kernels.library()})"
             if kernel
             else f"not available, runs 'rows' ({kernels.unavailable_reason()})"
         ),
         flush=True,
     )
+    chosen = {
+        kind: calibration.choose((b, n, HEADS, HEAD_DIM), (b, n, HEADS, HEAD_DIM))
+        for kind, (b, n) in SHAPES.items()
+    }
+    print(f"auto runs {chosen} (ranking {calibration.ranking()})", flush=True)
     cases = []
     for kind in args.shapes.split(","):
         batch, n = SHAPES[kind]

@@ -21,18 +21,22 @@ shape. They agree numerically, forward and backward (tests/test_attention.py):
   rematerialises each query block too, so those carries exist for one query
   block at a time (O(Nk * D) per head), for one more attention forward in
   the backward pass; outputs and gradients are unchanged.
-- "fused_cpu": the compiled CPU kernel of nbs_jax/kernels/attention_cpu.cc
-  (exact, fp32, one fused loop over (batch, head, query block) tiles with the
-  whole row of keys, called through the XLA FFI), built on demand with
-  `python -m nbs_jax.kernels.build`. Its backward pass is the vjp of "rows"
-  (recomputed: the kernel saves nothing). bf16/fp16 inputs are cast to fp32
-  for the kernel and its result back to v's dtype; fp64 inputs run "rows".
-  Without the library (not built, stale, or not loadable) it runs "rows",
-  with one logged warning. CPU only.
-- "auto": on CPU "fused_cpu" when its library is available, else "rows";
-  "xla" on every other platform (`lax.platform_dependent`, so a multi-platform
-  `jax.export` carries both; the choice between the kernel and "rows" is made
-  when tracing).
+- "fused_cpu": the compiled CPU kernel of nbs_jax/kernels (exact, fp32, one
+  fused loop over (batch, head, query block) tiles with the whole row of
+  keys, AVX-512, AVX2 or NEON by what the CPU has, called through the XLA
+  FFI), compiled on first use into a per-user cache. Its backward pass is a
+  fused kernel too (FlashAttention-2's: the forward keeps each row's
+  logsumexp, from which the backward recomputes the probabilities tile by
+  tile). bf16/fp16 inputs are cast to fp32 for the kernel and its result back
+  to v's dtype; fp64 inputs run "rows". Without the library (no compiler,
+  NBS_KERNELS=off, or not loadable) it runs "rows", with one logged warning.
+  CPU only.
+- "auto": on CPU the fastest of "fused_cpu" (where the kernel is available),
+  "rows" and "xla" (only where its scores are small, so that "auto" stays
+  linear in memory), as measured once per CPU and kernel build
+  (nbs_jax.kernels.calibration, cached); "xla" on every other platform
+  (`lax.platform_dependent`, so a multi-platform `jax.export` carries both;
+  the CPU choice is made when tracing).
 - "cudnn": `jax.nn.dot_product_attention(implementation="cudnn")`, the
   FlashAttention kernel on NVIDIA GPUs (fp16/bf16 only).
 - "pallas_tpu": the Pallas TPU splash-attention kernel
@@ -48,8 +52,8 @@ arithmetic, not their compilation or speed on the hardware (nothing here was
 run on a TPU or GPU).
 
 Serialization and the kernel. A program traced with "fused_cpu" (or "auto"
-on CPU with the library loaded) holds an XLA custom call to the FFI target
-`nbs_jax.kernels.TARGET`: it runs only in a process that has registered that
+on CPU where it chose the kernel) holds XLA custom calls to the FFI targets
+of `nbs_jax.kernels.TARGET`: it runs only in a process that has registered that
 target (import nbs_jax.kernels and call `load()`), and `jax.export` refuses to
 serialize it (a custom call without compatibility guarantees). `nbs export`
 therefore traces under `nbs_jax.kernels.disabled()`: its "auto" exports "rows"
@@ -288,24 +292,6 @@ def rows_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, block_size: int 
     return out.swapaxes(1, 2)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
-def _fused_fp32(q: jax.Array, k: jax.Array, v: jax.Array, block_size: int) -> jax.Array:
-    return kernels.attention(q, k, v)
-
-
-def _fused_fp32_forward(q, k, v, block_size):
-    return kernels.attention(q, k, v), (q, k, v)
-
-
-def _fused_fp32_backward(block_size, residuals, cotangent):
-    # The kernel keeps no softmax statistics; "rows" recomputes its tiles (the
-    # same arithmetic, so the gradient is that of the forward to rounding).
-    _, vjp = jax.vjp(functools.partial(rows_attention, block_size=block_size), *residuals)
-    return vjp(cotangent)
-
-
-_fused_fp32.defvjp(_fused_fp32_forward, _fused_fp32_backward)
-
 _warned_fallback = False
 
 
@@ -324,25 +310,35 @@ def _fused_or_rows(q: jax.Array, k: jax.Array, v: jax.Array, block_size: int) ->
         return rows_attention(q, k, v, block_size=block_size)
     dtype = v.dtype
     q, k, v = (x.astype(jnp.float32) for x in (q, k, v))
-    return _fused_fp32(q, k, v, block_size).astype(dtype)
+    return kernels.fused_attention(q, k, v).astype(dtype)
 
 
 def fused_cpu_attention(
     q: jax.Array, k: jax.Array, v: jax.Array, *, block_size: int = 256
 ) -> jax.Array:
-    """The compiled CPU kernel (nbs_jax.kernels), or "rows" without it (see the
-    module docstring). `block_size` is that of "rows", which computes the
-    gradient (and the forward, without the library); the kernel's own query
-    block is its default. CPU only (checked at trace time)."""
+    """The compiled CPU kernel (nbs_jax.kernels), forward and backward, or
+    "rows" without it (see the module docstring). `block_size` is that of
+    "rows", for the fallback; the kernel's own blocks are its defaults. CPU
+    only (checked at trace time)."""
     _require_backend("fused_cpu")
     return _fused_or_rows(q, k, v, block_size)
 
 
 def auto_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, block_size: int = 256) -> jax.Array:
-    """ "fused_cpu" (its library available) or "rows" on CPU, "xla" on every
-    other platform, chosen at lowering."""
-    cpu = _fused_or_rows if kernels.available() else rows_attention
-    cpu = functools.partial(cpu, block_size=block_size)
+    """On CPU the fastest of "fused_cpu", "rows" and "xla" as measured on this
+    CPU (nbs_jax.kernels.calibration; "xla" only for small scores), "rows"
+    inside `kernels.disabled()`; "xla" on every other platform. Chosen at
+    lowering."""
+    from nbs_jax.kernels import calibration
+
+    cpu = functools.partial(rows_attention, block_size=block_size)
+    # The CPU branch is traced for every platform: measure only where it runs.
+    if "cpu" in target_platforms() and not kernels.is_disabled():
+        choice = calibration.choose(q.shape, k.shape)
+        if choice == "fused_cpu":
+            cpu = functools.partial(_fused_or_rows, block_size=block_size)
+        elif choice == "xla":
+            cpu = xla_attention
     return jax.lax.platform_dependent(q, k, v, cpu=cpu, default=xla_attention)
 
 
