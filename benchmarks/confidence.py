@@ -1,4 +1,6 @@
-"""Left-right consistency on procedural held-out pairs with exact occlusion ground truth.
+"""Confidence on procedural held-out pairs: the left-right check against exact
+occlusion ground truth, and the sparsification of a model's learned and
+left-right confidences.
 
     python benchmarks/confidence.py                          # oracle only, seconds
     python benchmarks/confidence.py --checkpoint nbs_demo    # and a trained model
@@ -11,9 +13,17 @@ is not what the right view shows at x - d (or x - d leaves the image). Rows:
   from the model: its misses are occlusions whose occluder is within the
   threshold in disparity.
 - `model` (with --checkpoint): `Predictor(lr_check=...)`, the second pass on
-  the mirrored, swapped pair, as `nbs predict --lr-check` runs it; also the
-  sparsification AUC of its EPE ranked by the confidence, beside the oracle
-  ranking's and a random one's (`nbs_jax.eval.metrics.sparsification`).
+  the mirrored, swapped pair, as `nbs predict --lr-check` runs it.
+
+With --checkpoint a second table gives, per --auc-data set (default: the
+demo's held-out pairs and random-dot stereograms of the same layouts, the
+matching ladder's D2, where one view alone holds no depth cue), the model's
+EPE and the sparsification AUC of its errors (`nbs_jax.eval.metrics.
+sparsification`: 20 steps, per-image mean, lower is better) ranked by the
+learned confidence (a checkpoint with `model.decoder.confidence`; "-"
+without), by the left-right check, by their product (what `nbs predict
+--lr-check` writes for such a model), by the oracle (the error itself, the
+lowest reachable) and at random (flat at the EPE).
 
 Precision and recall of the occlusion mask (disagreement > threshold) against
 ~nocc are pooled over all pixels of all pairs, for each --thresholds value.
@@ -30,6 +40,10 @@ import cv2
 import numpy as np
 
 DEFAULT_DATA = "64@seed=1000003,h=64,w=128,max_disp=16"  # the demo's held-out pairs
+# The same held-out layouts as random-dot stereograms (benchmarks/matching_ladder.py's D2).
+DOTS_DATA = "64@seed=1000003,h=64,w=128,min_disp=1,max_disp=16,texture=dots,photometric=0"
+AUC_DATA = f"demo={DEFAULT_DATA};dots={DOTS_DATA}"
+RANKINGS = ("learned", "lr-check", "product", "oracle", "random")
 
 
 def counts(occ: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -57,7 +71,7 @@ def figure(path: str, sample: dict, result, check) -> None:
         "left view": sample["left"],
         "model disparity": colorize(result.disparity, result.valid),
         "model |error| 0-4 px": error_map(result.disparity, sample["disparity"]),
-        "model confidence": gray(result.confidence),
+        "model confidence": gray(result.lr_confidence),
         f"model occlusion (>{check.threshold:g} px)": gray(result.occlusion.astype(float)),
         "oracle confidence": gray(oracle_conf),
         "true occlusion": gray((~sample["nocc"]).astype(float)),
@@ -72,6 +86,45 @@ def figure(path: str, sample: dict, result, check) -> None:
     print(f"wrote {path}")
 
 
+def sparsification_row(samples: list[dict], results: list) -> dict[str, float]:
+    """EPE and the per-image mean AUC of each ranking in RANKINGS (NaN for the
+    learned and product rankings of a model without the confidence head)."""
+    from nbs_jax.eval import metrics
+
+    aucs: dict[str, list[float]] = {k: [] for k in RANKINGS}
+    epe = []
+    for sample, result in zip(samples, results, strict=True):
+        region = metrics.valid_gt(sample["disparity"], sample.get("valid"))
+        error = np.abs(result.disparity - sample["disparity"])[region]
+        epe.append(error.mean())
+        lr = metrics.sparsification(error, result.lr_confidence[region])
+        aucs["lr-check"].append(lr["auc"])
+        aucs["oracle"].append(lr["oracle_auc"])
+        aucs["random"].append(lr["random_auc"])
+        has_head = result.learned_confidence is not None
+        for name, conf in (("learned", result.learned_confidence), ("product", result.confidence)):
+            auc = metrics.sparsification(error, conf[region])["auc"] if has_head else np.nan
+            aucs[name].append(auc)
+    return {"epe": float(np.mean(epe)), **{k: float(np.mean(v)) for k, v in aucs.items()}}
+
+
+def sparsification_table(predictor, sets: str) -> None:
+    """One row per `name=spec` of `sets` (';'-separated synthetic specs)."""
+    from nbs_jax.data.synthetic import SyntheticStereo
+
+    print("\nsparsification AUC, px (EPE of the pixels left after removing the least "
+          "confident, 20 steps, per-image mean; lower is better)")  # fmt: skip
+    print(f"{'set':>6} {'pairs':>5} {'EPE':>7} " + " ".join(f"{k:>8}" for k in RANKINGS))
+    for item in filter(None, sets.split(";")):
+        name, _, spec = item.partition("=")
+        source = SyntheticStereo.from_spec(spec)
+        samples = [source[i] for i in range(len(source))]
+        results = predictor([s["left"] for s in samples], [s["right"] for s in samples])
+        row = sparsification_row(samples, results)
+        cells = " ".join("       -" if np.isnan(row[k]) else f"{row[k]:>8.3f}" for k in RANKINGS)
+        print(f"{name:>6} {len(samples):>5} {row['epe']:>7.3f} {cells}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default=DEFAULT_DATA, help="synthetic source spec")
@@ -80,10 +133,15 @@ def main() -> None:
     parser.add_argument("--tau", type=float, default=1.0, help="confidence scale, px")
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--figure", help="with --checkpoint: draw pair 0 to this PNG")
+    parser.add_argument(
+        "--auc-data",
+        default=AUC_DATA,
+        help="with --checkpoint: ';'-separated name=synthetic-spec sets for the "
+        "sparsification table (default: the demo's held-out pairs and random dots)",
+    )
     args = parser.parse_args()
 
     from nbs_jax.data.synthetic import SyntheticStereo
-    from nbs_jax.eval import metrics
     from nbs_jax.inference.confidence import LRCheck, lr_consistency, lr_disagreement
 
     source = SyntheticStereo.from_spec(args.data)
@@ -120,16 +178,9 @@ def main() -> None:
     results = predictor([s["left"] for s in samples], [s["right"] for s in samples])
     pairs = list(zip(samples, results, strict=True))
     measure("model", ((s, r.disparity, r.disparity_right) for s, r in pairs))
-    errors = [np.abs(r.disparity - s["disparity"]) for s, r in pairs]
-    confidences = [r.confidence for _, r in pairs]
-    aucs = [metrics.sparsification(e, c) for e, c in zip(errors, confidences, strict=True)]
-    mean = {k: np.mean([a[k] for a in aucs]) for k in ("auc", "oracle_auc", "random_auc")}
-    epe = np.mean([e.mean() for e in errors])
     if args.figure:
         figure(args.figure, samples[0], results[0], predictor.lr_check)
-    print(f"\nmodel EPE {epe:.3f} px; sparsification AUC (EPE vs confidence, 20 steps, per-image "
-          f"mean): {mean['auc']:.3f} | oracle {mean['oracle_auc']:.3f} | random "
-          f"{mean['random_auc']:.3f}")  # fmt: skip
+    sparsification_table(predictor, args.auc_data)
 
 
 if __name__ == "__main__":

@@ -54,7 +54,9 @@ def base_config() -> ConfigDict:
     # "nbs" (paper), "da3" (Depth Anything 3), "all_local", "all_global", or a
     # tuple of 0-based global layer indices.
     c.model.attention_schedule = "nbs"
-    c.model.attention = "xla"  # nbs_jax.ops.attention.IMPLEMENTATIONS
+    # nbs_jax.ops.attention.IMPLEMENTATIONS. "auto" is "xla" on TPU and GPU, and
+    # on CPU the fastest exact one measured there (the fused kernel or "rows").
+    c.model.attention = "auto"
     c.model.attention_block_size = 256  # key/query block for "blocked"; 256 is fastest on CPU
     # "blocked" only: rematerialise each query block in the backward pass, so
     # its key loop's carries are stored one query block at a time (10.4 GiB ->
@@ -114,6 +116,13 @@ def base_config() -> ConfigDict:
     # holds (4K, 16 sequence shards: 38.2 -> 27.2 GiB); untiled it saves
     # nothing there (1932x1330: 21.8 -> 23.1 GiB), not measured on GPU/TPU.
     c.model.decoder.remat = False
+    # A second DPT output, a per-pixel log-scale s of the disparity's error,
+    # trained by a Laplacian NLL beside the L1 (nbs_jax.losses, weight
+    # loss.confidence_weight); the predictor turns it into a confidence in
+    # [0, 1]. Off in the paper's configs (not in the paper, and a new head);
+    # for models trained from scratch, e.g. the CPU demo, whose errors are
+    # large enough for a ranking to matter.
+    c.model.decoder.confidence = False
 
     c.loss = ConfigDict()
     c.loss.gm_weight = 1.0  # paper: plain sum of L1 and gradient matching
@@ -122,6 +131,9 @@ def base_config() -> ConfigDict:
     # paper's formula per image), then averaged over images; "pooled": one
     # normalisation by the valid count of the whole batch.
     c.loss.reduction = "per_image"
+    # Weight of the Laplacian NLL of the confidence head; read only when
+    # model.decoder.confidence is on (then 0 leaves the head untrained).
+    c.loss.confidence_weight = 1.0
     # A training aid for models without pretraining, never in the paper's
     # configs (nbs_jax.routing): cross-entropy of one head's attention per
     # global block against the ground-truth right tokens (STTR-style), added

@@ -1,4 +1,5 @@
-"""Training losses: masked L1 plus multi-scale gradient matching.
+"""Training losses: masked L1, multi-scale gradient matching, and the
+Laplacian NLL of the optional confidence head.
 
 The paper ("Training Objective") trains with
 
@@ -26,6 +27,23 @@ Conventions (these are choices; the paper's formulas are per image):
 - Invalid pixels never reach arithmetic: gt is replaced by 0 there with
   `jnp.where` before the subtraction, so inf/nan in the holes give neither
   NaN values nor NaN gradients.
+
+With the confidence head (`model.decoder.confidence`, not in the paper) the
+model also predicts s = log b, b the Laplace scale of the error in pixels,
+and `total_loss` adds `loss.confidence_weight` times
+
+    L_nll = sum_i M_i (|sg(pred_i) - gt_i| exp(-s_i) + s_i) / sum_i M_i,
+
+the Laplace NLL without its constant log 2, reduced like the L1. Its minimum
+over s is at b = |error|, so exp(s) learns the expected absolute error. The
+residual is stopped (sg): without it the NLL's gradient in pred is
+exp(-s) sign(pred - gt), an L1 reweighted by the predicted confidence, which
+would pull the disparity towards the pixels it is already sure of and give
+up on the hard ones (the NLL can lower itself by raising s there instead of
+fixing them). Stopped, the NLL has no gradient in pred: the disparity's
+own head convolutions are trained by L1 + GM alone, s by the NLL, and the
+layers the two heads share (head_conv1 and below, the encoder) get both,
+the NLL's scaled by `loss.confidence_weight`.
 """
 
 from __future__ import annotations
@@ -150,6 +168,33 @@ def gradient_matching_loss(
     return pooled
 
 
+def laplace_nll_loss(
+    pred: jax.Array,
+    log_scale: jax.Array,
+    gt: jax.Array,
+    valid: jax.Array | None = None,
+    *,
+    reduction: str = "per_image",
+    signed: bool = False,
+) -> jax.Array:
+    """Masked mean of |sg(pred) - gt| exp(-s) + s over valid pixels, s =
+    `log_scale` (log of the Laplace scale in pixels); all (B, H, W). No
+    gradient reaches `pred` (the module docstring says why)."""
+    _check(pred, gt, valid)
+    if log_scale.shape != gt.shape:
+        raise InputError(f"log_scale shape {log_scale.shape} does not match gt shape {gt.shape}")
+    _check_reduction(reduction)
+    mask = valid_mask(gt, valid, signed)
+    residual = jnp.abs(_masked_difference(jax.lax.stop_gradient(pred), gt, mask))
+    # s is zeroed before exp, not after: where's unused branch would still
+    # carry 0 * exp(-s) into the gradient, NaN where exp(-s) overflows.
+    s = jnp.where(mask, log_scale.astype(residual.dtype), 0.0)
+    nll = jnp.where(mask, residual * jnp.exp(-s) + s, 0.0)
+    sums = jnp.sum(nll, axis=(1, 2))
+    counts = jnp.sum(mask, axis=(1, 2))
+    return _reduce(sums, counts, reduction)
+
+
 def _get(config: Mapping[str, Any] | None, key: str, default: Any) -> Any:
     if config is None:
         return default
@@ -163,12 +208,16 @@ def total_loss(
     loss_config: Mapping[str, Any] | None = None,
     *,
     signed: bool = False,
+    log_scale: jax.Array | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """L1 + gm_weight * GM, configured by `config.loss`; returns (loss, terms).
-    `signed` supervises negative gt too (`nbs_jax.model.is_signed`).
+    `signed` supervises negative gt too (`nbs_jax.model.is_signed`). With the
+    confidence head's `log_scale` (B, H, W), + confidence_weight * NLL.
 
     The terms dict holds `l1`, `gm`, `loss` and `valid_fraction` (the share of
-    supervised pixels in the batch) as scalars for logging.
+    supervised pixels in the batch) as scalars for logging; with `log_scale`
+    also `confidence_nll` and `error_scale`, the mean predicted b = exp(s) over
+    valid pixels (pixels), which a calibrated head keeps near `l1`.
     """
     gm_weight = float(_get(loss_config, "gm_weight", 1.0))
     gm_scales = int(_get(loss_config, "gm_scales", 4))
@@ -181,5 +230,18 @@ def total_loss(
     else:  # skip the work, keep the log key
         gm = jnp.zeros((), l1.dtype)
     loss = l1 + gm_weight * gm
-    valid_fraction = jnp.mean(valid_mask(gt, valid, signed).astype(l1.dtype))
-    return loss, {"loss": loss, "l1": l1, "gm": gm, "valid_fraction": valid_fraction}
+    mask = valid_mask(gt, valid, signed)
+    valid_fraction = jnp.mean(mask.astype(l1.dtype))
+    terms = {"l1": l1, "gm": gm, "valid_fraction": valid_fraction}
+    if log_scale is not None:
+        weight = float(_get(loss_config, "confidence_weight", 1.0))
+        if weight < 0:
+            raise ConfigError(f"loss.confidence_weight must be >= 0, got {weight}")
+        nll = laplace_nll_loss(pred, log_scale, gt, valid, reduction=reduction, signed=signed)
+        loss = loss + weight * nll
+        scale = jnp.exp(jnp.where(mask, jax.lax.stop_gradient(log_scale), 0.0))
+        terms["confidence_nll"] = nll
+        terms["error_scale"] = jnp.sum(jnp.where(mask, scale, 0.0)) / jnp.maximum(
+            jnp.sum(mask), 1
+        ).astype(l1.dtype)
+    return loss, {"loss": loss, **terms}

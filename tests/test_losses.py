@@ -12,6 +12,7 @@ from nbs_jax.errors import ConfigError, InputError
 # Eager jax dispatches op by op; compiled, each test case runs in milliseconds.
 l1 = jax.jit(losses.l1_loss, static_argnames="reduction")
 gm = jax.jit(losses.gradient_matching_loss, static_argnames=("scales", "reduction"))
+nll = jax.jit(losses.laplace_nll_loss, static_argnames="reduction")
 
 
 def _total(config=None):
@@ -195,3 +196,48 @@ def test_bad_arguments_raise_project_errors():
         losses.gradient_matching_loss(pred, gt, valid, scales=0)
     with pytest.raises(InputError, match="shape"):
         losses.l1_loss(pred[:, :4], gt, valid)
+
+
+# --------------------------------------------------------------------------- confidence NLL
+
+
+def test_laplace_nll_hand_computed():
+    # Valid pixels (0,0): |1 - 2| e^0 + 0 = 1 and (1,0): |3 - 1| e^-ln2 + ln2 = 1 + ln2;
+    # (0,1) has inf gt and (1,1) gt 0, and their huge s must not reach the value.
+    pred = np.array([[[1.0, 2.0], [3.0, 4.0]]], np.float32)
+    gt = np.array([[[2.0, np.inf], [1.0, 0.0]]], np.float32)
+    s = np.array([[[0.0, -1e4], [np.log(2.0), -1e4]]], np.float32)
+    assert float(nll(pred, s, gt, None)) == pytest.approx((1 + 1 + np.log(2)) / 2, rel=1e-6)
+
+
+def test_laplace_nll_stops_the_residual_and_trains_the_scale():
+    """The NLL sends no gradient into the disparity, so with the head the
+    disparity's gradient is the L1 + GM one; into s it is (1 - |d - gt| e^-s) / n
+    on valid pixels (per image, n = valid count) and 0 elsewhere."""
+    pred, gt, valid = _batch()
+    s = np.random.default_rng(1).normal(0.5, 0.5, pred.shape).astype(np.float32)
+    config = base_config().loss
+    with config.unlocked():
+        config.confidence_weight = 0.5
+        config.gm_scales = 1  # compiles faster; the GM term is still in the gradient
+    total = lambda p, s: losses.total_loss(p, gt, valid, config, log_scale=s)
+    d_pred, d_s = jax.jit(jax.grad(lambda p, s: total(p, s)[0], argnums=(0, 1)))(pred, s)
+    np.testing.assert_allclose(d_pred, _grad(config)(pred, gt, valid), rtol=1e-6, atol=1e-9)
+    mask = valid & np.isfinite(gt) & (gt > 0)
+    n = mask.sum(axis=(1, 2), keepdims=True) * pred.shape[0]  # per image, then the batch mean
+    residual = np.abs(pred - np.where(mask, gt, 0))
+    want = np.where(mask, 0.5 * (1 - residual * np.exp(-s)) / n, 0.0)
+    np.testing.assert_allclose(d_s, want, rtol=1e-4, atol=1e-7)
+    loss, terms = jax.jit(total)(pred, s)
+    assert float(loss) == pytest.approx(
+        float(_total(config)(pred, gt, valid)[0]) + 0.5 * float(terms["confidence_nll"]), rel=1e-6
+    )
+    # The scale that minimises the NLL is the residual: exp(s) learns E|error|.
+    best = np.log(np.maximum(residual, 1e-3))
+    at_best = float(nll(pred, best, gt, valid))
+    assert at_best < float(nll(pred, best + 0.1, gt, valid))
+    assert at_best < float(nll(pred, best - 0.1, gt, valid))
+    with pytest.raises(ConfigError, match="confidence_weight"):
+        losses.total_loss(pred, gt, valid, {"confidence_weight": -1.0}, log_scale=s)
+    with pytest.raises(InputError, match="log_scale"):
+        losses.laplace_nll_loss(pred, s[:, :4], gt, valid)

@@ -2,6 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import TINY_MODEL, random_params
 from jax.sharding import PartitionSpec as P
 
 from nbs_jax.config import load_config
@@ -14,6 +15,7 @@ from nbs_jax.model import (
     param_logical_axes,
 )
 from nbs_jax.model.config import default_decoder_layers, global_layers
+from nbs_jax.model.dpt import INIT_ERROR_SCALE, MIN_ERROR_SCALE
 
 
 def tiny_config(*overrides):
@@ -209,6 +211,47 @@ def test_decoder_remat_same_params_outputs_and_gradients(tiny, extra):
     )(params)
     for a, b in zip(jax.tree.leaves(grads(remat)), jax.tree.leaves(grads(plain)), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_confidence_head_adds_a_log_scale_and_leaves_the_disparity_alone():
+    """model.decoder.confidence adds scale_conv2/3 and nothing else; the disparity
+    is the headless model's on the shared parameters; log b is in pixels (the
+    head's start, log(5 % of W), gives b = 0.05 W + the 0.01 px floor); the
+    tiled tail gives the same two maps."""
+    small = [*TINY_MODEL, "resolution=(28, 42)"]
+    head = [*small, "model.decoder.confidence=true"]
+    strips = [*head, "model.decoder.tile_pixels=1", "model.decoder.tile_rows=12"]
+    config = load_config("nbs_tiny", head)
+    model, plain = build_model(config), build_model(load_config("nbs_tiny", small))
+    tiled = build_model(load_config("nbs_tiny", strips))
+    params = random_params(config)  # init_params compiles for ~30 s on 2 cores
+    decoder = {k: v for k, v in params["decoder"].items() if not k.startswith("scale_")}
+    assert set(params["decoder"]) - set(decoder) == {"scale_conv2", "scale_conv3"}
+    shared = {**params, "decoder": decoder}
+    start = {**params["decoder"]["scale_conv3"]}  # the initial head: a constant
+    start["kernel"] = np.zeros_like(start["kernel"])
+    start["bias"] = np.full_like(start["bias"], np.log(INIT_ERROR_SCALE))
+    started = {**params, "decoder": {**params["decoder"], "scale_conv3": start}}
+    left, right = images((2, 28, 42, 3))
+
+    @jax.jit
+    def run(params, shared, started):
+        both = lambda m, p=params: m.apply({"params": p}, left, right, log_scale=True)
+        alone = model.apply({"params": params}, left, right)
+        headless = plain.apply({"params": shared}, left, right)
+        return both(model), both(tiled), alone, headless, both(model, started)[1]
+
+    (disparity, log_scale), (tiled_d, tiled_s), alone, headless, s0 = run(params, shared, started)
+    assert disparity.shape == log_scale.shape == (2, 28, 42) and log_scale.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(alone), np.asarray(disparity))
+    np.testing.assert_allclose(np.asarray(disparity), np.asarray(headless), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tiled_d), np.asarray(disparity), rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(tiled_s), np.asarray(log_scale), rtol=1e-6, atol=1e-5)
+    assert float(jnp.min(log_scale)) > np.log(MIN_ERROR_SCALE) and float(jnp.std(log_scale)) > 0
+    b0 = INIT_ERROR_SCALE * 42 + MIN_ERROR_SCALE
+    np.testing.assert_allclose(np.exp(np.asarray(s0)), b0, rtol=1e-5)
+    with pytest.raises(ConfigError, match="confidence"):
+        plain.apply({"params": shared}, left, right, log_scale=True)
 
 
 def test_attention_remat_queries_reaches_the_encoder():

@@ -46,6 +46,7 @@ def test_old_checkpoint_predicts():
     (prediction,) = predictor([as_uint8(left)], [as_uint8(right)])
     disparity = np.asarray(prediction.disparity)
     assert disparity.shape == want.shape[1:] and np.isfinite(disparity).all()
+    assert prediction.confidence is None and prediction.error_scale is None  # no head
     # uint8 rounding of the images moves the output by a little, not more.
     np.testing.assert_allclose(disparity, want[0], atol=0.05 * float(np.abs(want).max()))
 

@@ -176,3 +176,11 @@ def test_scanned_vit_l_gets_the_labels_of_its_unrolled_layers():
             assert specs.get(path) == (spec and spec.shifted(1)), path
             paths.add(unrolled)
     assert paths == set(want)
+
+
+def test_confidence_head_output_conv_stays_on_adamw():
+    """With muon_on_convs the scale head's 3x3 conv goes to Muon, its c_in -> 1
+    output conv, like head_conv3, to AdamW."""
+    assert matrix_spec("decoder/scale_conv2/kernel", (3, 3, 128, 32), True) is not None
+    assert matrix_spec("decoder/scale_conv3/kernel", (1, 1, 32, 1), True) is None
+    assert matrix_spec("decoder/scale_conv2/kernel", (3, 3, 128, 32), False) is None

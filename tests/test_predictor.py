@@ -308,8 +308,10 @@ def test_input_resolution_runs_a_large_odd_size_on_its_own_token_grid(tmp_path):
 def test_large_resolutions_get_a_memory_linear_attention(monkeypatch):
     from nbs_jax.inference import predictor
 
-    config = load_config("nbs_vitl_966x546")
-    assert config.model.attention == "xla"
+    assert load_config("nbs_vitl_966x546").model.attention == "auto"  # the default
+    auto = load_config("nbs_vitl_966x546")
+    assert predictor.inference_attention(auto, None, None) is None  # linear on CPU already
+    config = load_config("nbs_vitl_966x546", ["model.attention=xla"])
     # On CPU a config's "xla" always becomes "auto" (its CPU formulation).
     assert predictor.inference_attention(config, None, None) == "auto"
     assert predictor.inference_attention(config, "input", None) == "auto"
@@ -321,6 +323,8 @@ def test_large_resolutions_get_a_memory_linear_attention(monkeypatch):
     assert predictor.inference_attention(config, None, None) is None  # 5382 tokens
     assert predictor.inference_attention(config, (2170, 3850), None) == "blocked"
     assert predictor.inference_attention(config, "input", None) == "blocked"
+    assert predictor.inference_attention(auto, None, None) is None  # "xla" there
+    assert predictor.inference_attention(auto, (2170, 3850), None) == "blocked"
 
 
 def test_cpu_inference_tiles_the_decoder_tail_with_the_same_output():
@@ -330,7 +334,9 @@ def test_cpu_inference_tiles_the_decoder_tail_with_the_same_output():
     from nbs_jax.model import build_model
 
     config = load_config(
-        "nbs_tiny", [*TINY_MODEL, "resolution=(28,42)", "model.decoder.tile_pixels=0"]
+        "nbs_tiny",
+        # "xla" attention: no loop of its own, so the only loops are the strips'.
+        [*TINY_MODEL, "resolution=(28,42)", "model.decoder.tile_pixels=0", "model.attention=xla"],
     )
     params = random_params(config)
     h, w = 14 * 40, 14 * 60

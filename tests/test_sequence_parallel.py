@@ -23,7 +23,8 @@ from nbs_jax.train import mesh as mesh_lib
 from nbs_jax.train import partitioning
 from nbs_jax.train.step import check_sequence_layout, make_loss_fn
 
-OVERRIDES = [*TINY_MODEL, "resolution=(28,42)", "train.batch_size=4"]
+# "xla" attention: its score shapes show where the tokens are split.
+OVERRIDES = [*TINY_MODEL, "resolution=(28,42)", "train.batch_size=4", "model.attention=xla"]
 TOKENS = 11  # per view: cls + 4 registers + 2 x 3 patches
 
 
@@ -94,8 +95,8 @@ def _assert_close(loss, grads, ref_loss, ref_grads):
         ("mesh.data=2", "mesh.sequence=4"),
         ("mesh.data=2", "mesh.fsdp=2", "mesh.sequence=2", "model.attention=blocked"),
         ("mesh.data=2", "mesh.sequence=2", "mesh.tensor=2"),
-        # The kernel where tests/test_kernels.py built it earlier in the
-        # session, else its "rows" fallback.
+        # The kernel, forward and backward (built on first use), else its
+        # "rows" fallback where there is no compiler.
         ("mesh.data=2", "mesh.sequence=4", "model.attention=fused_cpu"),
     ],
     ids=["data2_seq4", "data2_fsdp2_seq2_blocked", "data2_seq2_tensor2", "data2_seq4_fused"],

@@ -10,7 +10,10 @@ W_model) before it is compared with the original ground truth. With
 --predictions the files are matched to scenes by name (see
 `nbs_jax.eval.runner.PredictionFolder`). --lr-check adds the left-right
 consistency confidence (`nbs_jax.inference.confidence`) and scores it by its
-sparsification AUC, beside the oracle's and a random ranking's. --out also
+sparsification AUC, beside the oracle's and a random ranking's; a checkpoint
+whose model has the confidence head is scored so by its learned confidence
+(`nbs_jax.inference.learned_confidence`; with --lr-check, the product of
+both). --out also
 writes FILE.jsonl, one record per scene as it is scored; --resume continues
 from it.
 """
@@ -123,7 +126,8 @@ def _checkpoint_predictor(args: argparse.Namespace):
 
     def predict(sample):
         result = predictor(sample["left"], sample["right"], mono=mono)
-        if args.lr_check:
+        # The left-right one, a model's learned one, or their product.
+        if result.confidence is not None:
             return {"disparity": result.disparity, "confidence": result.confidence}
         return result.disparity
 

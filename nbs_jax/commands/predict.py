@@ -11,11 +11,18 @@ file name in two folders. Each pair writes, under OUT,
     <name>.pfm            float32 disparity (pixels, left view)
     <name>_disp16.png     uint16 disparity * 256, 0 = invalid (KITTI's format)
     <name>_color.png      turbo colour view
-    <name>_conf.npy       float32 confidence in [0, 1]                  with --lr-check
-    <name>_conf.png       the confidence as 8-bit gray (255 = 1)        with --lr-check
+    <name>_conf.npy       float32 confidence in [0, 1]     with --lr-check or a confidence head
+    <name>_conf.png       the confidence as 8-bit gray (255 = 1)             (the same)
     <name>_occ.png        occlusion mask (255 = occluded or outside)    with --lr-check
+    <name>_conf_learned.npy, <name>_conf_lr.npy   its two factors      with both
     <name>_depth.npy      depth in metres (inf = invalid)         with calibration
     <name>.ply            coloured point cloud (metres)           with calibration
+
+The confidence is the learned one of a checkpoint whose model has the
+confidence head (`model.decoder.confidence`, exp(-b / 1 px) for its expected
+error b), the left-right check's with `--lr-check` (exp(-diff / tau)), or
+with both their product (nbs_jax.inference.learned_confidence), whose two
+factors are then also written.
 
 With `--stereo-calib` (an unrectified rig, see nbs_jax.inference.rectify) the
 pair is rectified first; everything of the rectified left view is written as
@@ -90,8 +97,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lr.add_argument(
         "--lr-check",
         action="store_true",
-        help="write <name>_conf.npy/.png (exp(-|d_L(x) - d_R(x - d_L(x))| / tau)) and "
-        "<name>_occ.png (disagreement > threshold)",
+        help="write <name>_conf.npy/.png (exp(-|d_L(x) - d_R(x - d_L(x))| / tau), times the "
+        "learned confidence of a model with the confidence head) and <name>_occ.png "
+        "(disagreement > threshold)",
     )
     lr.add_argument("--lr-tau", type=float, help="confidence scale tau in pixels (default 1)")
     lr.add_argument(
@@ -169,7 +177,12 @@ def _write(out: Path, pair: PairFiles, prediction, args: argparse.Namespace) -> 
         np.save(out / f"{pair.name}_conf.npy", prediction.confidence)
         conf8 = np.round(prediction.confidence * 255).astype(np.uint8)
         io.write_image(out / f"{pair.name}_conf.png", conf8)
+    if prediction.occlusion is not None:
         io.write_image(out / f"{pair.name}_occ.png", prediction.occlusion.astype(np.uint8) * 255)
+    if prediction.learned_confidence is not None and prediction.lr_confidence is not None:
+        # _conf is their product; each factor is kept, to be used or ranked alone.
+        np.save(out / f"{pair.name}_conf_learned.npy", prediction.learned_confidence)
+        np.save(out / f"{pair.name}_conf_lr.npy", prediction.lr_confidence)
     if prediction.depth is None:
         return
     np.save(out / f"{pair.name}_depth.npy", prediction.depth)

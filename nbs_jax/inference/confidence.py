@@ -37,7 +37,8 @@ import numpy as np
 
 from nbs_jax.errors import ConfigError, InputError
 
-ApplyFn = Callable[[Any, jax.Array, jax.Array], jax.Array]
+# (params, left, right) -> disparity, or a pytree of such maps
+ApplyFn = Callable[[Any, jax.Array, jax.Array], Any]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,17 +58,21 @@ class LRCheck:
 def mirrored_pass(apply_fn: ApplyFn) -> Callable[[Any, jax.Array, jax.Array], tuple]:
     """`apply_fn(params, left, right) -> d_left` -> `fn(params, left, right) ->
     (d_left, d_right)`, the right view's disparity from the mirrored, swapped
-    pair, both from one call of `apply_fn` on a batch of twice the size."""
+    pair, both from one call of `apply_fn` on a batch of twice the size.
 
-    def both(params: Any, left: jax.Array, right: jax.Array) -> tuple[jax.Array, jax.Array]:
+    `apply_fn` may return any pytree of (B, H, W) maps, e.g. (disparity,
+    log-scale) of a model with the confidence head; then each of the two is
+    that pytree, the right view's maps mirrored back."""
+
+    def both(params: Any, left: jax.Array, right: jax.Array) -> tuple[Any, Any]:
         n = left.shape[0]
-        flip = lambda x: jnp.flip(x, axis=2)  # (B, H, W, C): mirror the width
+        flip = lambda x: jnp.flip(x, axis=2)  # (B, H, W, C) or (B, H, W): mirror the width
         out = apply_fn(
             params,
             jnp.concatenate([left, flip(right)], axis=0),
             jnp.concatenate([right, flip(left)], axis=0),
         )
-        return out[:n], jnp.flip(out[n:], axis=2)
+        return jax.tree.map(lambda x: x[:n], out), jax.tree.map(lambda x: flip(x[n:]), out)
 
     return both
 

@@ -11,6 +11,11 @@ while the device runs the current one.
     result = predictor("im0.png", "im1.png", calib="calib.txt")
     result.disparity, result.valid, result.depth, result.colored
 
+A model with the confidence head (`model.decoder.confidence`) also gives
+`result.confidence` (`nbs_jax.inference.learned_confidence`), and
+`lr_check=True` the left-right one (`nbs_jax.inference.confidence`); with
+both, `confidence` is their product.
+
 `resolution="input"` runs every pair at its own size instead: padded (edge
 replication) up to whole patches, 2872x1984 as 2884x1988 and 3840x2160 as
 3850x2170, with the positional grid resampled to that token grid as at any
@@ -39,10 +44,13 @@ from nbs_jax.data import io, sizing
 from nbs_jax.errors import ConfigError, InputError
 from nbs_jax.eval.metrics import disparity_to_depth
 from nbs_jax.inference.confidence import LRCheck, lr_consistency, mirrored_pass
-from nbs_jax.model import is_signed
+from nbs_jax.inference.learned_confidence import combine, learned_confidence
+from nbs_jax.model import has_confidence, is_signed
 from nbs_jax.ops.attention import REQUIRED_BACKEND
 
-ApplyFn = Callable[[Any, jax.Array, jax.Array], jax.Array]
+# (params, left, right) -> disparity, or (disparity, log-scale) for a model
+# with the confidence head
+ApplyFn = Callable[[Any, jax.Array, jax.Array], jax.Array | tuple[jax.Array, jax.Array]]
 ImageLike = np.ndarray | str | Path
 CalibLike = Mapping[str, float] | str | Path | None
 
@@ -74,8 +82,15 @@ class Prediction:
     calib: dict[str, float] | None = None
     # With lr_check (see nbs_jax.inference.confidence), at the same size:
     disparity_right: np.ndarray | None = None  # (H, W) float32, pixels of the right view
-    confidence: np.ndarray | None = None  # (H, W) float32 in [0, 1] from left-right agreement
+    # (H, W) float32 in [0, 1], higher = more trusted: the learned confidence, the
+    # left-right one, or with both their product (nbs_jax.inference.learned_confidence);
+    # None with neither.
+    confidence: np.ndarray | None = None
     occlusion: np.ndarray | None = None  # (H, W) bool: left-right disagreement > threshold
+    lr_confidence: np.ndarray | None = None  # (H, W) float32: exp(-diff / tau), with lr_check
+    # With the model's confidence head (model.decoder.confidence), at the same size:
+    error_scale: np.ndarray | None = None  # (H, W) float32 px: b, the expected |error|
+    learned_confidence: np.ndarray | None = None  # (H, W) float32: exp(-b / 1 px)
 
 
 # --------------------------------------------------------------------------- model
@@ -94,13 +109,17 @@ def inference_attention(
     """`attention` if given; else the config's, unless that is "xla" and either
     jax runs on CPU or the resolution is "input" or gives more than
     XLA_MAX_TOKENS joint tokens: then it is `memory_linear_attention()` (logged).
+    "auto" counts as "xla" off CPU (it is "xla" there) and stays on CPU (where
+    it is memory-linear already).
 
     On CPU "xla" always gives way: at NBS-L's 966x546 its forward peaks at
     6.0 GB RSS against 2.3 GB, and runs no faster (benchmarks/model_cost.py
     --breakdown, --memory-only)."""
-    if attention is not None or config.model.attention != "xla":
+    if attention is not None or config.model.attention not in ("xla", "auto"):
         return attention
     if jax.default_backend() == "cpu":
+        if config.model.attention == "auto":  # memory-linear on CPU already
+            return None
         log.info("attention 'auto' instead of the config's 'xla' on CPU (same outputs)")
         return memory_linear_attention()
     if resolution == INPUT:
@@ -112,8 +131,9 @@ def inference_attention(
             return None
     chosen = memory_linear_attention()
     log.info(
-        "attention %r instead of the config's 'xla' (%s), whose scores grow as tokens^2",
+        "attention %r instead of the config's %r (%s), whose scores grow as tokens^2",
         chosen,
+        config.model.attention,
         "per-input resolution" if tokens is None else f"{tokens} joint tokens",
     )
     return chosen
@@ -127,10 +147,15 @@ def check_resolution(resolution: Sequence[int] | str, patch_size: int) -> tuple[
 
 
 def model_forward(
-    config: ConfigDict, dtype: str | None = None, attention: str | None = None
+    config: ConfigDict,
+    dtype: str | None = None,
+    attention: str | None = None,
+    log_scale: bool = False,
 ) -> ApplyFn:
     """`(params, left, right) -> disparity` for float (B, H, W, 3) images in [0, 1],
-    with the compute dtype and attention kernel overridden for inference."""
+    with the compute dtype and attention kernel overridden for inference.
+    `log_scale` (a model with the confidence head only): `-> (disparity, log b)`,
+    b in pixels (nbs_jax.model.dpt)."""
     from nbs_jax.model import build_model
     from nbs_jax.model.config import parse_dtype
 
@@ -148,7 +173,8 @@ def model_forward(
         model = model.clone(config=c.replace(decoder_tile_pixels=CPU_TILE_PIXELS))
 
     def forward(params, left, right):
-        return model.apply({"params": params}, left, right).astype(jnp.float32)
+        out = model.apply({"params": params}, left, right, log_scale=log_scale)
+        return jax.tree.map(lambda x: x.astype(jnp.float32), out)
 
     return forward
 
@@ -251,10 +277,12 @@ class Predictor:
     """Runs a disparity function over pairs at a fixed native resolution.
 
     `apply_fn(params, left, right)` maps float32 (B, H, W, 3) images in [0, 1]
-    at `resolution` to (B, H, W) disparity in pixels; `from_checkpoint` builds
-    it from a trained model, tests pass an oracle. `resolution="input"` runs each
-    pair at its own size padded up to whole patches ("pad" mode, whatever
-    `resize_mode` says), one executable per padded size.
+    at `resolution` to (B, H, W) disparity in pixels, or to the pair
+    (disparity, log-scale) of a model with the confidence head, which adds
+    the learned confidence; `from_checkpoint` builds it from a trained model,
+    tests pass an oracle. `resolution="input"` runs each pair at its own size
+    padded up to whole patches ("pad" mode, whatever `resize_mode` says), one
+    executable per padded size.
     """
 
     def __init__(
@@ -310,7 +338,9 @@ class Predictor:
         XLA_MAX_TOKENS joint tokens (`inference_attention`).
         A given `config` must match the checkpoint's parameters. `lr_check`
         (True or an `LRCheck`) adds the right view's disparity, a confidence
-        and an occlusion mask to every prediction.
+        and an occlusion mask to every prediction. A checkpoint whose model
+        has the confidence head adds the learned confidence; one without it
+        (older checkpoints included) predicts as before.
         """
         from nbs_jax.checkpoint import load_checkpoint
 
@@ -322,7 +352,9 @@ class Predictor:
                 f"attention {name!r} needs a {needs.upper()}; jax runs on {jax.default_backend()}"
             )
         predictor = cls(
-            model_forward(config, dtype=dtype, attention=attention),
+            model_forward(
+                config, dtype=dtype, attention=attention, log_scale=has_confidence(config)
+            ),
             params,
             resolution=resolution or tuple(config.resolution),
             patch_size=config.model.patch_size,
@@ -345,8 +377,9 @@ class Predictor:
 
     def forward(self, left: np.ndarray, right: np.ndarray) -> Any:
         """(N <= batch_size, h, w, 3) native-size pairs -> (batch_size, h, w) disparity
-        on device, dispatched asynchronously; rows past N are padding. With the
-        left-right check, a (left view, right view) pair of such arrays."""
+        on device, dispatched asynchronously; rows past N are padding. (A
+        (disparity, log-scale) pair of such arrays with the confidence head.)
+        With the left-right check, a (left view, right view) pair of those."""
         pad = self.batch_size - len(left)
         widths = [(0, pad)] + [(0, 0)] * 3
         left, right = np.pad(left, widths), np.pad(right, widths)
@@ -378,7 +411,11 @@ class Predictor:
         return _Pair(sizing.apply(plan, left), sizing.apply(plan, right), plan, calib)
 
     def _finish(
-        self, native_disparity: np.ndarray, pair: _Pair, native_right: np.ndarray | None = None
+        self,
+        native_disparity: np.ndarray,
+        pair: _Pair,
+        native_right: np.ndarray | None = None,
+        native_log_scale: np.ndarray | None = None,
     ) -> Prediction:
         disparity = sizing.undo_disparity(pair.plan, native_disparity)
         valid = np.isfinite(disparity) & ((disparity > 0) | self.signed)
@@ -391,9 +428,16 @@ class Predictor:
         if native_right is not None:
             # At the original size, so that tau and the threshold are in its pixels.
             prediction.disparity_right = sizing.undo_disparity(pair.plan, native_right)
-            prediction.confidence, prediction.occlusion = lr_consistency(
+            prediction.lr_confidence, prediction.occlusion = lr_consistency(
                 disparity, prediction.disparity_right, self.lr_check
             )
+        if native_log_scale is not None:
+            # b is a disparity error, so it maps back as a disparity does (resized,
+            # times the width ratio), and the confidence's tau is in original pixels.
+            b = sizing.undo_disparity(pair.plan, np.exp(native_log_scale))
+            prediction.error_scale = b
+            prediction.learned_confidence = learned_confidence(b)
+        prediction.confidence = combine(prediction.learned_confidence, prediction.lr_confidence)
         return prediction
 
     # ------------------------------------------------------------------ public
@@ -461,7 +505,15 @@ class Predictor:
     def _collect(self, chunk: list[_Pair], out: Any) -> list[Prediction]:
         out = jax.device_get(out)  # waits for the device
         left, right = out if self.lr_check else (out, None)
+        # The right view's log-scale (of the mirrored pass) is not used.
+        disparity, log_scale = left if isinstance(left, tuple) else (left, None)
+        right = right[0] if isinstance(right, tuple) else right
         return [
-            self._finish(left[i], pair, None if right is None else right[i])
+            self._finish(
+                disparity[i],
+                pair,
+                None if right is None else right[i],
+                None if log_scale is None else log_scale[i],
+            )
             for i, pair in enumerate(chunk)
         ]

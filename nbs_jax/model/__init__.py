@@ -5,7 +5,7 @@
     vit.py               the encoder: patch embedding, blocks, local/global scopes
     attention.py         multi-head attention and its view folding (local vs joint)
     from_scratch.py      options for models without pretraining (mimetic init, RoPE)
-    dpt.py               the DPT decoder and disparity head
+    dpt.py               the DPT decoder, its disparity and log-scale heads
     pos_embed.py         resampling the learned positional grid to a token grid
     scan.py              the scanned layer layout and conversion between layouts
     sequence_parallel.py attention over token shards (`mesh.sequence > 1`)
@@ -21,6 +21,7 @@ from nbs_jax.model.nbs import (
     build_model,
     count_params,
     dummy_inputs,
+    has_confidence,
     init_params,
     is_signed,
     param_logical_axes,
@@ -33,6 +34,7 @@ __all__ = [
     "build_model",
     "count_params",
     "dummy_inputs",
+    "has_confidence",
     "init_params",
     "is_signed",
     "param_logical_axes",

@@ -153,7 +153,7 @@ class ModelConfig:
     dtype: Any = jnp.float32  # compute dtype; parameters stay float32
 
     # Attention: the implementation (nbs_jax.ops.attention) and its block.
-    attention: str = "xla"
+    attention: str = "auto"
     attention_block_size: int = 256
     # Not a network option (same outputs and gradients): "blocked" attention's
     # backward-pass memory (nbs_jax.ops.attention.blocked_attention).
@@ -185,6 +185,8 @@ class ModelConfig:
     decoder_tile_pixels: int = 4_194_304
     decoder_tile_rows: int = 128
     decoder_remat: bool = False
+    # A second output, the log-scale of the disparity's error (nbs_jax.model.dpt).
+    decoder_confidence: bool = False
 
     # Sow the q and k of global blocks into "intermediates", for the attention
     # auxiliary loss and the routing diagnostic (nbs_jax.routing). Set by the
@@ -295,6 +297,7 @@ class ModelConfig:
             decoder_tile_pixels=int(dec.tile_pixels),
             decoder_tile_rows=int(dec.tile_rows),
             decoder_remat=bool(dec.remat),
+            decoder_confidence=bool(dec.confidence),
         )
         unknown = set(overrides) - set(fields) - {"capture_qk"}
         if unknown:

@@ -9,6 +9,21 @@ image width, so the representation does not depend on the input resolution.
 returns (1 + a) sigmoid(x) - a in (-a, 1), a = `negative_range`, for rigs
 whose disparities can be negative. Both have the same parameters.
 
+`confidence` (`model.decoder.confidence`, off in the paper's configs) adds a
+second output beside the disparity: a per-pixel log-scale, the log of the
+Laplace scale b of the disparity's error (b is the expected |error|), trained
+by the NLL term of `nbs_jax.losses.laplace_nll_loss`. It is a branch of the
+head from head_conv1's output (`scale_conv2`, 3x3 to 32 channels, ReLU, then
+`scale_conv3`, 1x1 to one channel, no activation), the same layout as the
+disparity's own head_conv2/head_conv3, so both run in the same strips when
+tiled. Like the disparity it is predicted in units of the image width:
+log(b / W), which `log_scale_in_pixels` turns into log(b) in pixels (plus
+MIN_ERROR_SCALE on b). Old checkpoints have no `scale_conv*` parameters and
+load with it off. Use it for models trained from scratch (e.g. the CPU
+demo, `--set model.decoder.confidence=true`), whose errors vary enough
+across an image for a per-pixel confidence to pay; the paper's
+DINOv2-started configs keep its head as published.
+
 Bilinear resizes use half-pixel centres (as jax.image.resize) where the torch
 reference uses align_corners=True; the decoder is trained from scratch, so
 nothing has to match it numerically.
@@ -48,6 +63,14 @@ import numpy as np
 from nbs_jax.errors import ConfigError
 
 OUTPUTS = ("positive", "signed")
+
+# The log-scale head's start: b = 5 % of the width, the scale of an untrained
+# model's errors (its disparity starts at init_disparity = 5 % of W).
+INIT_ERROR_SCALE = 0.05
+# Added to b (pixels): exp(-s) weighs the residual in the NLL, and an
+# unbounded s could drive it to overflow on near-exact pixels; no ground
+# truth is accurate to 0.01 px.
+MIN_ERROR_SCALE = 0.01
 
 _KERNEL_AXES = (None, None, "conv_in", "conv_out")
 
@@ -227,6 +250,7 @@ class DPT(nn.Module):
     tile_pixels: int = 4_194_304
     tile_rows: int = 128
     remat: bool = False  # rematerialise the fusion blocks and the head (docstring)
+    confidence: bool = False  # the log-scale head (module docstring)
     dtype: jnp.dtype = jnp.float32
 
     def setup(self):
@@ -248,7 +272,7 @@ class DPT(nn.Module):
         fusion = nn.remat(FusionBlock, static_argnums=(3, 4)) if self.remat else FusionBlock
         self.fusion = [fusion(self.features, dtype) for _ in range(4)]
         # The head, after fusion_0: head_conv1, the resize to the output's size,
-        # then `_disparity`.
+        # then `_outputs`.
         self.head_conv1 = _conv(self.features // 2, 3, dtype)
         self.head_conv2 = _conv(32, 3, dtype)
         # Start near `init_disparity` * W: sigmoid(0) * W = W/2 would be a poor start.
@@ -264,14 +288,26 @@ class DPT(nn.Module):
             kernel_init=nn.initializers.normal(1e-3),
             bias_init=nn.initializers.constant(logit),
         )
+        if self.confidence:
+            self.scale_conv2 = _conv(32, 3, dtype)
+            self.scale_conv3 = _conv(
+                1,
+                1,
+                dtype,
+                kernel_init=nn.initializers.normal(1e-3),
+                bias_init=nn.initializers.constant(float(np.log(INIT_ERROR_SCALE))),
+            )
 
     def _signed_range(self) -> float:
         """a: the normalised output lies in (-a, 1); 0 for "positive"."""
         return float(self.negative_range) if self.output == "signed" else 0.0
 
-    def __call__(self, tokens: Sequence[jax.Array], grid: tuple[int, int]) -> jax.Array:
+    def __call__(
+        self, tokens: Sequence[jax.Array], grid: tuple[int, int]
+    ) -> jax.Array | tuple[jax.Array, jax.Array]:
         """tokens: four (B, h*w, D) patch-token maps. Returns normalised disparity
-        (B, h*p, w*p) in (0, 1) ("positive") or (-a, 1) ("signed"), in float32."""
+        (B, h*p, w*p) in (0, 1) ("positive") or (-a, 1) ("signed"), in float32;
+        with `confidence`, the pair (normalised disparity, log(b / W))."""
         h, w = grid
         feats = []
         for i, (t, project) in enumerate(zip(tokens, self.project, strict=True)):
@@ -288,30 +324,38 @@ class DPT(nn.Module):
         out_hw = (h * self.patch_size, w * self.patch_size)
         if 0 < self.tile_pixels < out_hw[0] * out_hw[1]:
             x = self.fusion[0](path, feats[0], size0, False)
-            normalised = self._tiled_tail(x, size0, out_hw)
+            out = self._tiled_tail(x, size0, out_hw)
         else:
             path = self.fusion[0](path, feats[0], size0, True)
 
             def head(mdl: DPT, path: jax.Array) -> jax.Array:
-                return mdl._disparity(_resize(mdl.head_conv1(path), out_hw))
+                return mdl._outputs(_resize(mdl.head_conv1(path), out_hw))
 
-            normalised = (nn.checkpoint(head) if self.remat else head)(self, path)
+            out = (nn.checkpoint(head) if self.remat else head)(self, path)
+        normalised = out[..., 0]
         if self.output == "signed":
             a = self._signed_range()
             normalised = (1 + a) * normalised - a
+        if self.confidence:
+            return normalised, out[..., 1]
         return normalised
 
-    def _disparity(self, x: jax.Array) -> jax.Array:
+    def _outputs(self, x: jax.Array) -> jax.Array:
         """The head after the resize: head_conv1's output at the output's size
-        (B, rows, W, F/2) -> normalised disparity (B, rows, W) in (0, 1)."""
-        x = nn.relu(self.head_conv2(x))
-        return jax.nn.sigmoid(self.head_conv3(x)[..., 0].astype(jnp.float32))
+        (B, rows, W, F/2) -> (B, rows, W, K) float32: normalised disparity in
+        (0, 1), then with `confidence` log(b / W). One array, so that the tiled
+        tail's strips carry both outputs."""
+        disparity = self.head_conv3(nn.relu(self.head_conv2(x))).astype(jnp.float32)
+        outputs = [jax.nn.sigmoid(disparity)]
+        if self.confidence:
+            outputs.append(self.scale_conv3(nn.relu(self.scale_conv2(x))).astype(jnp.float32))
+        return jnp.concatenate(outputs, axis=-1)
 
     def _tiled_tail(
         self, x: jax.Array, size0: tuple[int, int], out_hw: tuple[int, int]
     ) -> jax.Array:
         """fusion_0's resize and out_conv, head_conv1, the resize to `out_hw` and
-        `_disparity`, in row strips: x (B, h4, w4, F) -> (B, H, W) in (0, 1)."""
+        `_outputs`, in row strips: x (B, h4, w4, F) -> (B, H, W, K)."""
         s = self.tile_rows
         halo = jnp.arange(s + 2, dtype=jnp.int32) - 1  # rows a 3x3 conv reads for s rows
 
@@ -326,7 +370,14 @@ class DPT(nn.Module):
         head = _strips(head_input, self, size0[0], s, self.remat)
 
         def output(mdl: DPT, start: jax.Array) -> jax.Array:
-            # s rows of the normalised disparity
-            return mdl._disparity(_resize_rows(head, start + halo, out_hw))[:, 1:-1]
+            # s rows of the normalised disparity (and log-scale)
+            return mdl._outputs(_resize_rows(head, start + halo, out_hw))[:, 1:-1]
 
         return _strips(output, self, out_hw[0], s, self.remat)
+
+
+def log_scale_in_pixels(log_scale: jax.Array, width: int) -> jax.Array:
+    """The head's r = log(b / W) -> log(W e^r + MIN_ERROR_SCALE), log b in pixels
+    of an image `width` wide with b bounded below smoothly (the gradient never
+    stops, unlike a clip)."""
+    return jnp.logaddexp(log_scale + np.log(width), np.log(MIN_ERROR_SCALE))

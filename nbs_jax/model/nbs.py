@@ -3,7 +3,9 @@
     disparity = W * sigmoid(DPT(encoder(left, right)[left tokens]))
 
 (with `model.decoder.output="signed"`, W * ((1 + a) sigmoid(.) - a), which
-reaches down to -a W; see nbs_jax.model.dpt).
+reaches down to -a W; see nbs_jax.model.dpt). With `model.decoder.confidence`
+the DPT also predicts the log-scale s = log b (b in pixels, the Laplace
+scale of the disparity's error), returned on request (`log_scale=True`).
 
 There is no cost volume, no 3D convolution and no iterative refinement. A
 monocular run passes a zero right image; nothing is special-cased for it.
@@ -18,9 +20,9 @@ import jax
 import jax.numpy as jnp
 
 from nbs_jax.config import ConfigDict
-from nbs_jax.errors import InputError
+from nbs_jax.errors import ConfigError, InputError
 from nbs_jax.model.config import ModelConfig
-from nbs_jax.model.dpt import DPT
+from nbs_jax.model.dpt import DPT, log_scale_in_pixels
 from nbs_jax.model.vit import Encoder
 
 
@@ -36,6 +38,7 @@ def build_decoder(config: ModelConfig, **kwargs: Any) -> DPT:
         tile_pixels=config.decoder_tile_pixels,
         tile_rows=config.decoder_tile_rows,
         remat=config.decoder_remat,
+        confidence=config.decoder_confidence,
         dtype=config.dtype,
         **kwargs,
     )
@@ -61,9 +64,17 @@ class NBS(nn.Module):
         return build_decoder(self.config)
 
     @nn.compact
-    def __call__(self, left: jax.Array, right: jax.Array) -> jax.Array:
-        """left, right: (B, H, W, 3) in [0, 1]. Returns disparity in pixels, (B, H, W) f32."""
+    def __call__(
+        self, left: jax.Array, right: jax.Array, log_scale: bool = False
+    ) -> jax.Array | tuple[jax.Array, jax.Array]:
+        """left, right: (B, H, W, 3) in [0, 1]. Returns disparity in pixels, (B, H, W) f32;
+        with `log_scale` (a model with `decoder_confidence` only), the pair
+        (disparity, log b in pixels). The head runs either way, so its
+        parameters exist after any init; jitted, XLA drops it when it is not
+        returned (not inside the tiled tail's loop, which computes both)."""
         c = self.config
+        if log_scale and not c.decoder_confidence:
+            raise ConfigError("log_scale needs the confidence head: model.decoder.confidence")
         if left.shape != right.shape:
             raise InputError(f"left and right shapes differ: {left.shape} vs {right.shape}")
         if left.ndim != 4 or left.shape[-1] != 3:
@@ -75,13 +86,26 @@ class NBS(nn.Module):
         layers = Encoder(c, name="encoder")(images, c.decoder_layers)
         left_patches = [t[:, 0, c.prefix :] for t in layers]
         grid = (left.shape[1] // c.patch_size, left.shape[2] // c.patch_size)
-        return build_decoder(c, name="decoder")(left_patches, grid) * left.shape[2]
+        out = build_decoder(c, name="decoder")(left_patches, grid)
+        width = left.shape[2]
+        if not c.decoder_confidence:
+            return out * width
+        normalised, normalised_log_scale = out
+        if not log_scale:
+            return normalised * width
+        return normalised * width, log_scale_in_pixels(normalised_log_scale, width)
 
 
 def build_encoder(model_config: ConfigDict, **overrides: Any) -> Encoder:
     """The encoder of a config's `model` section; `overrides` replace
     `ModelConfig` fields."""
     return Encoder(ModelConfig.from_config(model_config, **overrides))
+
+
+def has_confidence(config: ConfigDict) -> bool:
+    """Whether the model of `config` has the learned-confidence head
+    (`model.decoder.confidence`; configs saved before it existed read False)."""
+    return ModelConfig.from_config(config.model).decoder_confidence
 
 
 def is_signed(config: ConfigDict) -> bool:

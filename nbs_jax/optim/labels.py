@@ -7,9 +7,9 @@ for (Jordan 2024; Liu et al. 2025). Everything else goes to AdamW: the patch
 embedding and the positional grid (input layers, whose gradients are not
 matrix-like), cls/register/view tokens, norms, biases, LayerScale, and the DPT
 decoder. `muon_on_convs=True` also sends the decoder's conv kernels to Muon,
-viewed as (kh*kw*c_in, c_out) matrices; the last prediction conv, a
-c_in -> 1 output layer, stays on AdamW like every output layer in the
-Muon papers.
+viewed as (kh*kw*c_in, c_out) matrices; the last prediction convs, c_in -> 1
+output layers (`head_conv3`, and the confidence head's `scale_conv3`), stay
+on AdamW like every output layer in the Muon papers.
 
 Rules match whole paths, so a renamed parameter falls to AdamW; the labels
 test lists every parameter of the ViT-L model so such a move cannot go unseen.
@@ -42,7 +42,7 @@ BLOCK_MATRICES: tuple[tuple[str, MatrixSpec], ...] = (
 )
 # flax Conv and ConvTranspose kernels are (kh, kw, c_in, c_out).
 DECODER_CONVS: tuple[tuple[str, MatrixSpec], ...] = (
-    (r"decoder/(?!head_conv3/).+/kernel", MatrixSpec(fan_in=(0, 1, 2), fan_out=(3,))),
+    (r"decoder/(?!(?:head|scale)_conv3/).+/kernel", MatrixSpec(fan_in=(0, 1, 2), fan_out=(3,))),
 )
 
 

@@ -81,10 +81,12 @@ def _gt_mean(batch: Batch, signed: bool = False) -> jax.Array:
 def make_loss_fn(model: NBS, config: ConfigDict) -> Callable[..., tuple[jax.Array, Metrics]]:
     """`loss_fn(params, batch, step) -> (loss, terms)`: the paper's loss, plus
     the attention auxiliary loss (`loss.attention_aux`, a from-scratch training
-    aid, nbs_jax.routing) when its weight is > 0."""
+    aid, nbs_jax.routing) when its weight is > 0, and the confidence head's
+    NLL when the model has one (`model.decoder.confidence`, nbs_jax.losses)."""
     aux = config.loss.attention_aux
     use_aux = float(aux.weight) > 0
     signed = model.config.signed  # supervise negative gt too
+    with_scale = model.config.decoder_confidence
     if use_aux:
         model = routing.capturing(model)
 
@@ -94,11 +96,18 @@ def make_loss_fn(model: NBS, config: ConfigDict) -> Callable[..., tuple[jax.Arra
             {"params": params},
             left,
             right,
+            log_scale=with_scale,
             mutable=["intermediates"] if use_aux else False,
         )
-        pred, state = out if use_aux else (out, None)
+        out, state = out if use_aux else (out, None)
+        pred, log_scale = out if with_scale else (out, None)
         loss, terms = total_loss(
-            pred, batch["disparity"], batch["valid"], config.loss, signed=signed
+            pred,
+            batch["disparity"],
+            batch["valid"],
+            config.loss,
+            signed=signed,
+            log_scale=log_scale,
         )
         terms["gt_disparity_mean"] = _gt_mean(batch, signed)
         if use_aux:

@@ -19,7 +19,17 @@ from tqdm import tqdm
 from nbs_jax.errors import WriteFailure
 
 # Shown on the stdout line, in this order, when present.
-_LINE_KEYS = ("loss", "l1", "gm", "grad_norm", "lr/muon", "lr/adamw")
+# (confidence_nll and error_scale: the confidence head's, nbs_jax.losses.)
+_LINE_KEYS = (
+    "loss",
+    "l1",
+    "gm",
+    "confidence_nll",
+    "error_scale",
+    "grad_norm",
+    "lr/muon",
+    "lr/adamw",
+)
 
 
 def _fmt(value: float) -> str:
