@@ -75,23 +75,34 @@ def run_row(name: str, functions: str, out: Path) -> list[dict]:
     return rows
 
 
+def _mesh(mesh: dict) -> str:
+    used = [f"{axis} {n}" for axis, n in mesh.items() if n > 1]
+    return " x ".join(used) or "1 device"
+
+
 def table(rows: list[dict]) -> str:
-    head = ("| row | function | topology | peak GiB / HBM | fits | FLOPs ratio | collectives GiB "
-            "| roofline ms | MFU bound | compile s |")  # fmt: skip
+    """The newest result of each row and function, in the order first seen."""
+    newest = {(r.get("row", r["config"]), r["function"]): r for r in rows}
+    head = ("| row | function | config, mesh, attention | peak GiB / HBM | fits "
+            "| compiled / ideal TFLOP per chip | collectives GiB per chip "
+            "| roofline ms (compute, HBM, ICI) | MFU bound | compile s |")  # fmt: skip
     lines = [head, "|" + "---|" * 10]
-    for r in rows:
+    for (name, function), r in newest.items():
+        where = f"{r['config']}, {r['topology']} {_mesh(r['mesh'])}, {r['attention']}"
         if "error" in r:  # the compiler ran out of HBM
-            need = "?" if r["peak_gib"] is None else f"{r['peak_gib']:.1f}"
-            lines.append(f"| {r.get('row', r['config'])} | {r['function']} | {r['topology']} | "
-                         f"{need} / {r['hbm_per_chip_gib']:.0f} | NO | | | | | "
+            need = "?" if r["peak_gib"] is None else f">= {r['peak_gib']:.1f}"
+            hbm = f"{need} / {r['hbm_per_chip_gib']:.0f}"
+            lines.append(f"| {name} | {function} | {where} | {hbm} | NO | | | | | "
                          f"{r['compile_s']:.0f} |")  # fmt: skip
             continue
         coll = sum(c["bytes"] for c in r["collectives"].values()) / 1024**3
+        t = {k: v * 1e3 for k, v in r["roofline_s"].items()}
         lines.append(
-            f"| {r.get('row', r['config'])} | {r['function']} | {r['topology']} | "
-            f"{r['peak_gib']:.1f} / {r['hbm_per_chip_gib']:.0f} | {'yes' if r['fits'] else 'NO'} | "
-            f"{r['flops_ratio']:.3f} | {coll:.2f} | {r['roofline_step_s'] * 1e3:.0f} | "
-            f"{r['mfu_bound']:.2f} | {r['compile_s']:.0f} |"
+            f"| {name} | {function} | {where} | {r['peak_gib']:.1f} / {r['hbm_per_chip_gib']:.0f} "
+            f"| {'yes' if r['fits'] else 'NO'} | {r['flops_per_chip'] / 1e12:.1f} / "
+            f"{r['ideal_flops_per_chip'] / 1e12:.1f} ({r['flops_ratio']:.3f}) | {coll:.2f} | "
+            f"{r['roofline_step_s'] * 1e3:.0f} ({t['compute']:.0f}, {t['hbm']:.0f}, "
+            f"{t['ici']:.0f}) | {r['mfu_bound']:.2f} | {r['compile_s']:.0f} |"
         )
     return "\n".join(lines)
 

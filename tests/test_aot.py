@@ -150,3 +150,21 @@ def test_out_of_memory_messages_give_the_bytes_needed():
         20.81 * gib
     )
     assert hbm_needed("RESOURCE_EXHAUSTED: something else") is None
+
+
+def test_splash_kernels_are_counted_from_their_shapes():
+    """Splash attention carries no cost estimate: forward 4 and the fused
+    backward 10 FLOPs per (B, H, Lq, Lk, D), from q's and k's shapes, with or
+    without a batch axis (XLA drops a batch of one)."""
+
+    def kernel(name, shape, operands):
+        return hlo.Instruction(name, shape, "custom-call", operands, "")
+
+    qk = "s8[1,1,1] f32[3,2,256,64] f32[3,2,128,64] f32[3,2,128,64]"
+    fwd = kernel("splash_mha_fwd_segmented_residuals.4", "(f32[3,2,256,64])", qk)
+    assert hlo._custom_flops(fwd) == 4 * 3 * 2 * 256 * 128 * 64
+    fused = kernel("splash_mha_dkv_no_residuals.2", "(f32[3,1,2,256,64], f32[3,2,128,64])", qk)
+    assert hlo._custom_flops(fused) == 10 * 3 * 2 * 256 * 128 * 64
+    unbatched = kernel("splash_mha_fwd_residuals.5", "(f32[2,256,64])",
+                       "s8[1,1,1] f32[2,256,64] f32[2,256,64] f32[2,256,64]")  # fmt: skip
+    assert hlo._custom_flops(unbatched) == 4 * 2 * 256 * 256 * 64

@@ -454,11 +454,12 @@ def _custom_flops(instr: Instruction) -> float:
     for prefix, per in _KERNEL_FLOPS.items():
         if not instr.name.startswith(prefix):
             continue
-        # q and k are the first two rank-4 float operands, (B, H, L, D).
-        shapes = [d for t, d in arrays(instr.operands) if t.startswith(("f", "bf")) and len(d) == 4]
-        if len(shapes) < 2:
+        # q and k are the first two float operands, (B, H, L, D), or (H, L, D)
+        # where XLA dropped a batch of one.
+        shapes = [d for t, d in arrays(instr.operands) if t.startswith(("f", "bf")) and len(d) >= 3]
+        if len(shapes) < 2 or len(shapes[0]) != len(shapes[1]) or len(shapes[0]) > 4:
             return 0.0
-        (b, h, lq, d), lk = shapes[0], shapes[1][2]
+        (b, h, lq, d), lk = (1,) * (4 - len(shapes[0])) + shapes[0], shapes[1][-2]
         if prefix == "splash_mha_dkv" and any(len(d) == 5 for _, d in arrays(instr.shape)):
             per += _FUSED_DQ
         return per * b * h * lq * lk * d
