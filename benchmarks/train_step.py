@@ -1,6 +1,7 @@
 """Train-step cost on this CPU: step time, samples/s and MFU; peak memory of remat.
 
     python benchmarks/train_step.py [--repeats 2] [--skip-memory]
+    python benchmarks/train_step.py --attention xla,rows,auto --small-only --skip-memory
     python benchmarks/train_step.py --memory-options --repeats 5   # cost of the memory options
 
 Each case runs the real jitted train step of `nbs_jax.train.step` (loss,
@@ -243,6 +244,13 @@ def main() -> None:
         action="store_true",
         help="only the step-time cost of model.attention_remat_queries and model.decoder.remat",
     )
+    parser.add_argument(
+        "--attention",
+        default="auto",
+        help="comma-separated attentions of the small case, e.g. xla,auto (the kernel's "
+        "fused backward against XLA's)",
+    )
+    parser.add_argument("--small-only", action="store_true", help="only the small case")
     args = parser.parse_args()
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}, {os.cpu_count()} CPUs")
     print(f"load average {os.getloadavg()}")
@@ -250,14 +258,13 @@ def main() -> None:
         print(json.dumps({"memory_options": memory_options_cost(args.repeats)}))
         return
     rows = [
-        time_case("small (ViT-S) native", "nbs_small", ["train.batch_size=1"], args.repeats),
-        time_case(
-            "base (ViT-B) half-size",
-            "nbs_base",
-            ["train.batch_size=1", "resolution=(280,490)"],
-            args.repeats,
-        ),
-    ]
+        time_case(f"small (ViT-S) native, {attention}", "nbs_small",
+                  ["train.batch_size=1", f"model.attention={attention}"], args.repeats)
+        for attention in args.attention.split(",")
+    ]  # fmt: skip
+    if not args.small_only:
+        half = ["train.batch_size=1", "resolution=(280,490)"]
+        rows.append(time_case("base (ViT-B) half-size", "nbs_base", half, args.repeats))
     memory = [] if args.skip_memory else [memory_case(True), memory_case(False)]
     if len(memory) == 2:
         print(
