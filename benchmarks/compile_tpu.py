@@ -30,7 +30,11 @@ B128 = ["train.batch_size=128"]
 # the 14-pixel patch), its 32 pairs with each pair's tokens split over a
 # sequence axis of 2: fsdp 8 x data 4 x sequence 2. Blocked attention: the
 # Pallas kernels do not run under the sequence axis (nbs_jax.model.sequence_parallel).
-SEQUENCE = [*SCAN, "model.attention=blocked", "mesh.data=4", "mesh.sequence=2"]
+# Without its two memory options a step needs >= 198 GiB per chip at 2870x1988
+# and >= 410 at 3836x2156 (the compiler's refusal): the blocked attention's
+# per-query-block remat and the decoder's remat.
+SEQUENCE = [*SCAN, "model.attention=blocked", "mesh.data=4", "mesh.sequence=2",
+            "model.attention_remat_queries=true", "model.decoder.remat=true"]  # fmt: skip
 # name -> (config, topology, overrides). The configs' global batch is 128 pairs.
 ROWS = {
     "stage1_v5p": ("stage1_base", "v5p:4x4x4", PALLAS),
