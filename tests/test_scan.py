@@ -259,8 +259,10 @@ def test_a_scanned_encoder_returns_any_layer(models, layers):
 @pytest.mark.parametrize("schedule", ["all_local", "all_global", "nbs"])
 def test_only_a_varying_scope_is_a_cond(schedule):
     # No lax.cond when every layer has the same scope; the same network either way.
-    unrolled = config(f"model.attention_schedule={schedule}")
-    scanned = config(f"model.attention_schedule={schedule}", "model.scan_layers=true")
+    # ("xla" attention: "auto" is a platform_dependent, itself a cond.)
+    pinned = [f"model.attention_schedule={schedule}", "model.attention=xla"]
+    unrolled = config(*pinned)
+    scanned = config(*pinned, "model.scan_layers=true")
     params = random_params(unrolled)
     stacked = stack_layers(params, build_model(scanned).encoder.segments())
     left, right = _images()
