@@ -46,6 +46,8 @@ def kernel():
     registered; the loader has checked that it is built from these sources)."""
     if jax.default_backend() != "cpu":
         pytest.skip("the kernel is for XLA:CPU")
+    if kernels.switched_off():
+        pytest.skip(f"{kernels.SWITCH_ENV}=off: the kernel is turned off")
     try:
         build.compiler()
     except build.BuildError as e:
@@ -292,7 +294,8 @@ def test_stale_library_is_refused(kernel, monkeypatch):
 
 @pytest.fixture
 def fresh_loader(monkeypatch, tmp_path):
-    """The loader as in a new process, with an empty cache."""
+    """The loader as in a new process, with an empty cache, not switched off."""
+    monkeypatch.delenv(kernels.SWITCH_ENV, raising=False)
     monkeypatch.setattr(kernels, "_loaded", {})
     monkeypatch.setattr(kernels, "_failures", {})
     monkeypatch.setenv(kernels.CACHE_ENV, str(tmp_path / "cache"))
