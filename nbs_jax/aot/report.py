@@ -196,6 +196,22 @@ def hbm_needed(message: str) -> float | None:
     return float(m.group(1)) * _UNITS[m.group(2)] if m else None
 
 
+def _header(
+    function: str, config: ConfigDict, topo: Topology, mesh: jax.sharding.Mesh
+) -> dict[str, Any]:
+    """What every row says of itself: the function, config, slice and mesh."""
+    return {
+        "function": function,
+        "config": config.name,
+        "topology": topo.name,
+        "chips": topo.chips,
+        "devices": mesh.size,
+        "mesh": dict(mesh.shape),
+        "attention": config.model.attention,
+        "hbm_per_chip_gib": topo.chip.hbm_per_device / GIB,
+    }
+
+
 def _does_not_fit(
     function: str,
     config: ConfigDict,
@@ -207,14 +223,7 @@ def _does_not_fit(
     """The row of a program that the compiler refused for want of HBM."""
     needed = hbm_needed(message)
     return {
-        "function": function,
-        "config": config.name,
-        "topology": topo.name,
-        "chips": topo.chips,
-        "devices": mesh.size,
-        "mesh": dict(mesh.shape),
-        "attention": config.model.attention,
-        "hbm_per_chip_gib": topo.chip.hbm_per_device / GIB,
+        **_header(function, config, topo, mesh),
         "peak_gib": None if needed is None else needed / GIB,
         "fits": False,
         "error": next((x for x in message.splitlines() if "hbm" in x), message.splitlines()[0]),
@@ -260,14 +269,7 @@ def report_one(
     roofline = max(times.values())
     kernel = next((t for t in analysis.custom_calls if t.startswith(KERNEL_TARGETS)), None)
     row = {
-        "function": function,
-        "config": config.name,
-        "topology": topo.name,
-        "chips": topo.chips,
-        "devices": ndev,
-        "mesh": dict(mesh.shape),
-        "attention": config.model.attention,
-        "hbm_per_chip_gib": chip.hbm_per_device / GIB,
+        **_header(function, config, topo, mesh),
         "memory_gib": {k: v / GIB for k, v in memory.items()},
         "peak_gib": memory["peak"] / GIB,
         "fits": memory["peak"] <= chip.hbm_per_device,

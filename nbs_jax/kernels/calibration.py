@@ -24,6 +24,7 @@ rest read the result. Delete the file to measure again.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -50,6 +51,7 @@ _lock = threading.Lock()
 _rankings: dict[str, tuple[str, ...]] = {}  # key -> fastest first
 
 
+@functools.cache  # read once: `auto` asks at every attention layer it traces
 def cpu_model() -> str:
     """This CPU's model name from /proc/cpuinfo, else what `platform` says."""
     with contextlib.suppress(OSError):
