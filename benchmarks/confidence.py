@@ -43,7 +43,6 @@ DEFAULT_DATA = "64@seed=1000003,h=64,w=128,max_disp=16"  # the demo's held-out p
 # The same held-out layouts as random-dot stereograms (benchmarks/matching_ladder.py's D2).
 DOTS_DATA = "64@seed=1000003,h=64,w=128,min_disp=1,max_disp=16,texture=dots,photometric=0"
 AUC_DATA = f"demo={DEFAULT_DATA};dots={DOTS_DATA}"
-RANKINGS = ("learned", "lr-check", "product", "oracle", "random")
 
 
 def counts(occ: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -86,43 +85,17 @@ def figure(path: str, sample: dict, result, check) -> None:
     print(f"wrote {path}")
 
 
-def sparsification_row(samples: list[dict], results: list) -> dict[str, float]:
-    """EPE and the per-image mean AUC of each ranking in RANKINGS (NaN for the
-    learned and product rankings of a model without the confidence head)."""
-    from nbs_jax.eval import metrics
-
-    aucs: dict[str, list[float]] = {k: [] for k in RANKINGS}
-    epe = []
-    for sample, result in zip(samples, results, strict=True):
-        region = metrics.valid_gt(sample["disparity"], sample.get("valid"))
-        error = np.abs(result.disparity - sample["disparity"])[region]
-        epe.append(error.mean())
-        lr = metrics.sparsification(error, result.lr_confidence[region])
-        aucs["lr-check"].append(lr["auc"])
-        aucs["oracle"].append(lr["oracle_auc"])
-        aucs["random"].append(lr["random_auc"])
-        has_head = result.learned_confidence is not None
-        for name, conf in (("learned", result.learned_confidence), ("product", result.confidence)):
-            auc = metrics.sparsification(error, conf[region])["auc"] if has_head else np.nan
-            aucs[name].append(auc)
-    return {"epe": float(np.mean(epe)), **{k: float(np.mean(v)) for k, v in aucs.items()}}
-
-
 def sparsification_table(predictor, sets: str) -> None:
     """One row per `name=spec` of `sets` (';'-separated synthetic specs)."""
-    from nbs_jax.data.synthetic import SyntheticStereo
+    from nbs_jax.eval.probes import RANKINGS, confidence_probe
 
     print("\nsparsification AUC, px (EPE of the pixels left after removing the least "
           "confident, 20 steps, per-image mean; lower is better)")  # fmt: skip
     print(f"{'set':>6} {'pairs':>5} {'EPE':>7} " + " ".join(f"{k:>8}" for k in RANKINGS))
-    for item in filter(None, sets.split(";")):
-        name, _, spec = item.partition("=")
-        source = SyntheticStereo.from_spec(spec)
-        samples = [source[i] for i in range(len(source))]
-        results = predictor([s["left"] for s in samples], [s["right"] for s in samples])
-        row = sparsification_row(samples, results)
+    named = dict(item.partition("=")[::2] for item in filter(None, sets.split(";")))
+    for name, row in confidence_probe(predictor, named).items():
         cells = " ".join("       -" if np.isnan(row[k]) else f"{row[k]:>8.3f}" for k in RANKINGS)
-        print(f"{name:>6} {len(samples):>5} {row['epe']:>7.3f} {cells}")
+        print(f"{name:>6} {row['pairs']:>5} {row['epe']:>7.3f} {cells}")
 
 
 def main() -> None:

@@ -25,9 +25,12 @@ training disparity) and of StereoSGBM (the demo's parameters, holes filled),
 and routing: the attention mass that the left patch tokens of the first
 global block put on their ground-truth right tokens (best head; the
 interpolated pair of tokens, `nbs_jax.routing`), as a multiple of chance
-(1 / number of keys). `fusion` rungs are the early-fusion diagnostic (both
-views on channels in one patch embedding): not NBS, a bound on what decoder,
-data and budget reach once routing is trivial; they have no routing figure.
+(1 / number of keys); 2x/1x: the resolution rung, (EPE / 2) with the held-out
+scenes rendered at twice the size (disparities doubled) and run at that size,
+over the 1x EPE (1.00: the model holds at the new size). `fusion` rungs are
+the early-fusion diagnostic (both views on channels in one patch embedding):
+not NBS, a bound on what decoder, data and budget reach once routing is
+trivial; they have no routing figure.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ import numpy as np
 from nbs_jax import demo, routing
 from nbs_jax.config import ConfigDict, apply_overrides, load_config
 from nbs_jax.data.synthetic import SyntheticStereo
+from nbs_jax.eval import probes
 from nbs_jax.eval.baselines import SGBMParams, fill_background, sgbm_disparity
 from nbs_jax.model import build_model
 from nbs_jax.train.loop import train
@@ -136,10 +140,13 @@ OPTIONS[FULL + "+qknorm"] = [*OPTIONS[FULL], "model.qk_norm=true"]
 # Patch size: 16-px patches (4 x 8 tokens a view) put every disparity of D1
 # within one or two tokens.
 OPTIONS[FULL + "+rv+p16"] = [*OPTIONS[FULL + "+rv"], "model.patch_size=16"]
+# The resolution rung: positions from RoPE alone, no learned grid to resample
+# at another size (model.absolute_pos); read its 2x/1x column.
+OPTIONS[FULL + "+rv-grid"] = [*OPTIONS[FULL + "+rv"], "model.absolute_pos=false"]
 DEFAULT_RUNGS = [
     *("D0/base", f"D0/{FULL}", f"D0/{FULL}+rv", f"D1/{FULL}", f"D1/{FULL}+rv"),
     *("D2/base", f"D2/{FULL}", f"D2/{FULL}+rv", "D2/fusion"),
-    *(f"D3/{FULL}", f"D3/{FULL}+rv", "D3/fusion"),
+    *(f"D3/{FULL}", f"D3/{FULL}+rv", f"D3/{FULL}+rv-grid", "D3/fusion"),
 ]
 
 
@@ -148,6 +155,7 @@ DEFAULT_RUNGS = [
 RESET = [
     "model.rope=false",
     "model.rope_values=false",
+    "model.absolute_pos=true",
     "model.qk_norm=false",
     "model.early_fusion=false",
     "model.init.pos_embed=normal",
@@ -202,6 +210,21 @@ def epe(pred: np.ndarray, sample: dict) -> float:
     return float(np.abs(pred - sample["disparity"])[mask].mean())
 
 
+def epe_at_scale(config: ConfigDict, params, n: int, scale: float) -> float:
+    """Held-out EPE / scale with the held-out scenes rendered at `scale` x the
+    size, disparities scaled (`nbs_jax.eval.probes.scaled_source`), each run at
+    its own size: 1 x the 1x EPE when the model holds at the new size."""
+    spec = config.eval.data.split(":", 1)[1]
+    source = probes.scaled_source(spec, scale, config.model.patch_size)
+    forward = jax.jit(build_model(config).apply)
+    errors = []
+    for i in range(min(n, len(source))):
+        s = source[i]
+        left, right = (s[k][None].astype(np.float32) / 255 for k in ("left", "right"))
+        errors.append(epe(np.asarray(forward({"params": params}, left, right))[0], s))
+    return float(np.mean(errors)) / (source.width / SyntheticStereo.from_spec(spec).width)
+
+
 def score(config: ConfigDict, params, samples: list[dict]) -> dict[str, float]:
     model = build_model(config)
     capture = not config.model.early_fusion
@@ -241,6 +264,7 @@ def score(config: ConfigDict, params, samples: list[dict]) -> dict[str, float]:
         ),  # fmt: skip
         "sgbm": float(np.mean(sgbm_epe)),
         "routing": (sum(masses) / len(samples)) / float(chance) if capture else float("nan"),
+        "epe_2x": epe_at_scale(config, params, len(samples), 2.0),
     }
 
 
@@ -275,15 +299,18 @@ def run_rung(rung: str, steps: int, extra: list[str], samples: int) -> dict:
 def format_row(r: dict) -> str:
     ratio = r["epe"] / r["constant"]
     routing_text = "    -" if np.isnan(r["routing"]) else f"{r['routing']:5.1f}x"
+    at_2x = r.get("epe_2x")  # rows recorded before the resolution rung lack it
+    at_2x_text = "-" if at_2x is None else f"{at_2x / r['epe']:.2f}"
     return (
         f"{r['rung']:<28} {r['steps']:>5} {r['epe']:>7.2f} {r['constant']:>8.2f} {ratio:>7.2f} "
-        f"{r['sgbm']:>6.2f} {routing_text:>8} {r['train_l1']:>7.2f} {r['seconds']:>6.0f}"
+        f"{r['sgbm']:>6.2f} {routing_text:>8} {at_2x_text:>6} {r['train_l1']:>7.2f} "
+        f"{r['seconds']:>6.0f}"
     )
 
 
 HEADER = (
     f"{'rung':<28} {'steps':>5} {'EPE':>7} {'constant':>8} {'/const':>7} {'SGBM':>6} "
-    f"{'routing':>8} {'trainL1':>7} {'sec':>6}"
+    f"{'routing':>8} {'2x/1x':>6} {'trainL1':>7} {'sec':>6}"
 )
 
 

@@ -66,4 +66,8 @@ def get_config() -> ConfigDict:
 
     c.demo = ConfigDict()
     c.demo.minutes = 15.0
+    # After training: the harder held-out set, the held-out scenes at other
+    # sizes and the confidence's sparsification (nbs_jax.demo.probe).
+    c.demo.probe_pairs = 64
+    c.demo.resolution_scales = (1.0, 1.5, 2.0)
     return c

@@ -50,6 +50,9 @@ def base_config() -> ConfigDict:
     c.model.patch_size = 14
     c.model.num_registers = 4
     c.model.pos_grid = 148  # learned square PE grid, resampled to the token grid
+    # False: no learned grid, positions from RoPE alone (needs model.rope; from
+    # scratch only: nbs_jax.model.from_scratch says when to use it).
+    c.model.absolute_pos = True
     c.model.view_embedding = True  # learned left/right embedding (see model.py)
     # "nbs" (paper), "da3" (Depth Anything 3), "all_local", "all_global", or a
     # tuple of 0-based global layer indices.

@@ -40,6 +40,7 @@ DEFAULT_CONFIG = "demo_cpu"
 ROWS = ("model", "constant", "sgbm")
 REGIONS = ("all", "noc")
 TABLE_METRICS = (("epe", "EPE"), ("bad1", "bad@1"), ("bad2", "bad@2"), ("bad4", "bad@4"))
+HARD_SEED = 2_000_003  # the harder held-out set's; training uses 0, the held-out set 1000003
 MEAN_DISPARITY_SCENES = 256  # training scenes averaged for the constant baseline
 # Keys that change what is shown, not what is computed: a rerun may differ in them.
 PRESENTATION_KEYS = ("train.progress_bar ",)
@@ -146,19 +147,42 @@ def eval_spec(config: ConfigDict) -> str:
     return f"synthetic:{config.eval.samples}@seed={config.eval.seed},h={h},w={w}"
 
 
-def eval_source(config: ConfigDict):
-    """The held-out pairs of the `eval` section (the training loop's own), and
-    their disparity range, which SGBM's search must cover."""
-    from nbs_jax.data.pipeline import build_eval_source
+def eval_source(config: ConfigDict, data: str | None = None):
+    """The held-out pairs of `data` (a source spec; default: the `eval`
+    section's, the training loop's own), and their synthetic source, whose
+    disparity range SGBM's search must cover."""
+    from nbs_jax.data import pipeline
+    from nbs_jax.data.registry import open_source
 
-    source = build_eval_source(config)
+    source = pipeline.build_eval_source(config) if data is None else open_source(data)
     synthetic = getattr(source, "source", source)  # a spec'd source comes wrapped
     if not hasattr(synthetic, "disparity_range"):
         raise ConfigError(
             f"the demo evaluates on procedural pairs: eval.data must be '' or a synthetic "
-            f"spec, got {config.eval.data!r}"
+            f"spec, got {data or config.eval.data!r}"
         )
-    return source, synthetic.disparity_range
+    return source, synthetic
+
+
+def probe_sets(config: ConfigDict) -> dict[str, str]:
+    """The probes' synthetic specs (no "synthetic:" prefix), `demo.probe_pairs`
+    pairs each: "demo", the held-out scenes; "dots", the same layouts as
+    random-dot stereograms (one view alone holds no depth cue); "hard", the
+    harder held-out set, never trained on: the demo's size and disparity
+    range with other textures, steep slants, curved surfaces, thin bars, weak
+    and repeated texture and random-dot scenes
+    (`nbs_jax.data.synthetic.HARD_SPEC_KEYS`), on its own seed."""
+    from nbs_jax.data.synthetic import HARD_SPEC_KEYS
+
+    held_out = eval_source(config)[1]
+    lo, hi = held_out.disparity_range
+    size = f"h={held_out.height},w={held_out.width},min_disp={lo:g},max_disp={hi:g}"
+    pairs = int(config.demo.probe_pairs)
+    return {
+        "demo": f"{pairs}@seed={held_out.seed},{size}",
+        "dots": f"{pairs}@seed={held_out.seed},{size},texture=dots,photometric=0",
+        "hard": f"{pairs}@seed={HARD_SEED},{size},{HARD_SPEC_KEYS}",
+    }
 
 
 def _summary(result: Mapping[str, Any]) -> dict[str, Any]:
@@ -167,19 +191,26 @@ def _summary(result: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def evaluate_rows(
-    config: ConfigDict, workdir: Path, *, progress: bool = True
+    config: ConfigDict,
+    workdir: Path,
+    *,
+    data: str | None = None,
+    set_name: str | None = None,
+    progress: bool = True,
 ) -> tuple[dict[str, Any], dict[str, Callable[[Mapping[str, Any]], np.ndarray]]]:
-    """The three rows over the held-out set (each one `nbs_jax.eval.runner` run,
-    per-scene records in `<workdir>/eval/<row>.jsonl`); also returns the
-    predictors, for the figures."""
+    """The three rows over the held-out set `data` (a source spec; default:
+    the `eval` section's). Each row is one `nbs_jax.eval.runner` run, with
+    per-scene records in `<workdir>/eval/[<set_name>/]<row>.jsonl`. Also
+    returns the predictors, for the figures."""
     from nbs_jax.eval.runner import evaluate
     from nbs_jax.inference import Predictor
 
-    source, disparity_range = eval_source(config)
-    data = eval_spec(config)
+    source, synthetic = eval_source(config, data)
+    records = workdir / "eval" / (set_name or "")
+    data = data or eval_spec(config)
     predictor = Predictor.from_checkpoint(workdir, batch_size=1)
     constant = mean_training_disparity(config)
-    sgbm = SGBMParams.for_range(*disparity_range)
+    sgbm = SGBMParams.for_range(*synthetic.disparity_range)
 
     matches: dict[str, np.ndarray] = {}  # scene -> SGBM output with its holes
 
@@ -208,7 +239,7 @@ def evaluate_rows(
             fn,
             name=data,
             predictor=labels[name],
-            records_path=workdir / "eval" / f"{name}.jsonl",
+            records_path=records / f"{name}.jsonl",
             progress=progress,
         )
     density = float(np.mean([np.isfinite(raw_sgbm(source[i])).mean() for i in range(len(source))]))
@@ -225,6 +256,80 @@ def evaluate_rows(
         },
     }
     return rows, predictors
+
+
+def probe(config: ConfigDict, workdir: Path, *, progress: bool = True) -> dict[str, Any]:
+    """Beyond the held-out set, for a finished run (`nbs_jax.eval.probes`):
+
+    - "hard": the three rows on the harder held-out set (`probe_sets`);
+    - "resolution": the held-out scenes at each `demo.resolution_scales` x the
+      training size, run at their own size and at the native one, beside the
+      constant (scaled) and SGBM (range scaled);
+    - "confidence": the sparsification AUC of the learned confidence, the
+      left-right check, their product, the oracle and random, on each set.
+    """
+    from nbs_jax.eval import probes
+    from nbs_jax.inference import Predictor
+    from nbs_jax.inference.confidence import LRCheck
+
+    sets = probe_sets(config)
+    hard, _ = evaluate_rows(
+        config, workdir, data=f"synthetic:{sets['hard']}", set_name="hard", progress=progress
+    )
+    constant = mean_training_disparity(config)
+    patch = int(config.model.patch_size)
+    width = probes.scaled_source(sets["demo"], 1.0, patch).width
+
+    def scaled_constant(scale: float):
+        value = constant * probes.scaled_source(sets["demo"], scale, patch).width / width
+        return lambda s: np.full(s["disparity"].shape, value, np.float32)
+
+    def scaled_sgbm(scale: float):
+        source = probes.scaled_source(sets["demo"], scale, patch)
+        params = SGBMParams.for_range(*source.disparity_range)
+        return lambda s: fill_background(sgbm_disparity(s["left"], s["right"], params))
+
+    scales = tuple(float(k) for k in config.demo.resolution_scales)
+    resolution = probes.resolution_probe(
+        str(workdir),
+        sets["demo"],
+        scales,
+        extra={"constant": scaled_constant, "sgbm": scaled_sgbm},
+    )
+    predictor = Predictor.from_checkpoint(workdir, batch_size=8, lr_check=LRCheck())
+    return {
+        "hard": hard,
+        "resolution": resolution,
+        "confidence": probes.confidence_probe(predictor, sets),
+    }
+
+
+def format_probes(runs: Mapping[str, Mapping[str, Any]]) -> str:
+    """The resolution and confidence blocks of `probe`, one or more runs
+    (name -> blocks), as two tables."""
+    lines = ["EPE (px, all pixels) of the held-out scenes rendered at k x the training size"]
+    for i, (name, blocks) in enumerate(runs.items()):
+        res = blocks["resolution"]
+        scales = list(res["scales"])
+        if not i:
+            head = "".join(f"{k:>8}" for k in scales)
+            lines.append(f"{'run':<14}{'row':<10}{head}{'ratio':>8}")
+        for row, ratio in res["epe_ratio"].items():
+            cells = "".join(f"{res['scales'][k][row]['all']['epe']:>8.3f}" for k in scales)
+            lines.append(f"{name:<14}{row:<10}{cells}{ratio:>8.3f}")
+    lines += ["ratio: (EPE at the largest k / k) / EPE at 1x", ""]
+    lines.append("sparsification AUC as a multiple of a random ranking's (lower is better)")
+    keys = ("learned", "lr-check", "product", "oracle")
+    head = "".join(f"{k:>10}" for k in keys)
+    lines.append(f"{'run':<14}{'set':<10}{'EPE':>8}{'random':>8}{head}")
+    for name, blocks in runs.items():
+        for set_name, row in blocks["confidence"].items():
+            cells = "".join(
+                f"{row[k + '_vs_random']:>10.3f}" if math.isfinite(row[k]) else f"{'-':>10}"
+                for k in keys
+            )
+            lines.append(f"{name:<14}{set_name:<10}{row['epe']:>8.3f}{row['random']:>8.3f}{cells}")
+    return "\n".join(lines)
 
 
 def format_table(rows: Mapping[str, Mapping[str, Any]], title: str = "") -> str:
@@ -362,7 +467,10 @@ def _run(
             "averaging": "per_image",
         },
     }
-    results = {**rows, "run": summary}
+    echo("nbs demo: probing the harder set, other resolutions and the confidence")
+    blocks = probe(config, workdir, progress=progress)
+    summary["hard"] = {"data": f"synthetic:{probe_sets(config)['hard']}"}
+    results = {**rows, **blocks, "run": summary}
     path = workdir / "results.json"
     path.write_text(json.dumps(results, indent=2))
     table = format_table(
@@ -379,6 +487,8 @@ def _run(
         f"(holes counted as errors instead: bad@2 all "
         f"{_number(rows['sgbm']['holes_as_errors']['all']['bad2'])}%)"
     )
+    echo(format_table(blocks["hard"], title="the harder held-out set (never trained on)"))
+    echo(format_probes({"model": blocks}))
     echo(f"wrote {path}, {curve.name} and {len(figures)} *_color.png in {workdir}")
     echo(
         f"the checkpoint works as is: nbs predict --checkpoint {workdir} LEFT RIGHT -o OUT; "

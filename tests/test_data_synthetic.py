@@ -206,3 +206,252 @@ def test_shifted_principal_point_gives_negative_disparities():
     assert min(plain[i]["disparity"].min() for i in range(len(plain))) >= 1 - 1e-3
     with pytest.raises(ConfigError, match="disp_offset must be >= 0"):
         SyntheticStereo(disp_offset=-1)
+
+
+# ---------------------------------------------------------------- the hard held-out options
+
+
+def _digest(sample) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for key in ("left", "right", "disparity", "nocc", "disparity_right"):
+        h.update(np.ascontiguousarray(sample[key]).tobytes())
+    return h.hexdigest()
+
+
+def test_default_scenes_are_unchanged():
+    """The training data and the held-out sets must not move when options are
+    added: the digest was taken from the renderer before dots/slant/thin/curved/
+    novel existed (OpenCV 5.1.0, numpy 2.4.6; a library upgrade that changes
+    resampling would change it too)."""
+    s = SyntheticStereo(length=2, seed=0, height=64, width=128, max_disp=16)[1]
+    assert _digest(s) == "07e66c3651e4c1cfa05d54f8355f49dab9c63f6949d781091453a9255aa23408"
+    # Spelling the new options' defaults out changes nothing either.
+    same = SyntheticStereo.from_spec("2@seed=0,h=64,w=128,max_disp=16,dots=0,slant=1,"
+                                     "thin=none,curved=0")[1]  # fmt: skip
+    assert _digest(same) == _digest(s)
+
+
+def test_hard_spec_keys_parse_and_bad_values_are_refused():
+    from nbs_jax.data.synthetic import HARD_SPEC_KEYS
+
+    src = SyntheticStereo.from_spec(f"4@seed=2000003,h=64,w=128,max_disp=16,{HARD_SPEC_KEYS}")
+    assert src.texture == "novel" and src.max_shapes == 14
+    assert (src.dots, src.curved, src.thin, src.slant) == (0.25, 0.5, 0.3, 2.0)
+    assert (src.weak, src.repeat) == (0.25, 0.25)
+    assert SyntheticStereo.from_spec("1@thin=none").thin is None
+    assert SyntheticStereo.from_spec("1@slant=0").slant == 0
+    for bad, field in [("dots=1.5", "dots"), ("dots=-0.1", "dots"), ("curved=2", "curved"),
+                       ("thin=-0.5", "thin"), ("thin=1.1", "thin"), ("slant=-1", "slant"),
+                       ("slant=inf", "slant"), ("slant=nan", "slant"), ("dots=x", "dots"),
+                       ("texture=weird", "texture")]:  # fmt: skip
+        with pytest.raises(ConfigError, match=field):
+            SyntheticStereo.from_spec(f"4@{bad}")
+
+
+def _bulge(axis: int, amp: float):
+    """A box surface (left-image u in [20.3, 90.7], v in [8.2, 55.6]) with a
+    bulge of `amp` px along `axis`, as facets; plus the base surface and box."""
+    from nbs_jax.data import synthetic
+
+    polygon = np.array([[20.3, 8.2], [90.7, 8.2], [90.7, 55.6], [20.3, 55.6]])
+    box = (20.3, 8.2, 90.7, 55.6)
+    grey = np.repeat(np.arange(256, dtype=np.uint8), 3).reshape(256, 1, 3)
+    tex_affine = np.array([[1.0, 0, 0], [0, 1.0, 0]])
+    base = synthetic._Surface(polygon, (6.0, -0.02, 0.01), synthetic._dot_field(), tex_affine, grey)
+    return base, box, synthetic._facets(base, axis, amp, box)
+
+
+def _render(surfaces, view, h=64, w=128):
+    """Disparity (NaN where nothing is drawn) and coverage of one view."""
+    from nbs_jax.data import synthetic
+
+    image = np.zeros((h, w, 3), np.uint8)
+    zbuf = np.full((h, w), -np.inf, np.float32)
+    ids = np.full((h, w), 255, np.uint8)
+    for surface in surfaces:
+        synthetic._draw(surface, view, image, zbuf, ids, 0)
+    return np.where(ids == 0, zbuf, np.nan), ids == 0
+
+
+@pytest.mark.parametrize("axis,amp", [(0, 6.0), (0, -6.0), (1, 5.0), (1, -5.0)])
+def test_curved_facets_are_continuous_and_exact(axis, amp):
+    base, box, facets = _bulge(axis, amp)
+    assert len(facets) == 12 and all(f.plane[1] <= 0.3 for f in facets)
+    assert [f.joined for f in facets] == [False] + [True] * 11
+    (t0, t1), half = (box[axis], box[axis + 2]), (box[axis + 2] - box[axis]) / 2
+
+    # Left view: the facets tile the polygon's raster within the box, once each.
+    d, covered = _render(facets, "left")
+    _, plain = _render([base], "left")
+    v, u = np.mgrid[0:64, 0:128]
+    t = (u, v)[axis]
+    np.testing.assert_array_equal(covered, plain & (t >= t0) & (t < t1))
+    # ... on the curve up to the secants' error |amp| / k^2.
+    a, b, c = base.plane
+    curve = a + b * u + c * v + amp * (1 - ((t - (t0 + half)) / half) ** 2)
+    assert np.abs(d - curve)[covered].max() <= abs(amp) / 144 + 1e-3
+    # ... and continuous: a step between neighbours lies between the two facets'
+    # slopes (a jump at a seam would leave that range).
+    for ax in (0, 1):
+        slopes = [f.plane[1 + ax] for f in facets]
+        step = np.diff(d, axis=1 - ax)
+        both = covered[:, 1:] & covered[:, :-1] if ax == 0 else covered[1:] & covered[:-1]
+        assert min(slopes) - 1e-4 <= step[both].min() and step[both].max() <= max(slopes) + 1e-4
+
+    # Right view: no holes (each row of the convex box is one run of pixels) ...
+    dr, covered_r = _render(facets, "right")
+    for row in covered_r:
+        cols = np.flatnonzero(row)
+        assert cols.size == 0 or cols.size == cols[-1] - cols[0] + 1
+    assert covered_r.sum() > 0.9 * covered.sum() * min(1 - f.plane[1] for f in facets)
+    # ... and each right pixel x shows the point u = x + d_r whose disparity is d_r.
+    ur = np.arange(128)[None] + dr
+    tr = (ur, np.broadcast_to(v, ur.shape))[axis]
+    edges = np.array([f.band[1] for f in facets] + [facets[-1].band[2]])
+    k = np.clip(np.searchsorted(edges, tr, side="right") - 1, 0, len(facets) - 1)
+    planes = np.array([f.plane for f in facets])[k]
+    expected = planes[..., 0] + planes[..., 1] * ur + planes[..., 2] * v
+    assert np.abs(expected - dr)[covered_r].max() < 1e-3
+
+
+def test_curved_scenes_are_consistent_pairs():
+    from nbs_jax.data import synthetic
+
+    cfg = SyntheticStereo(length=6, seed=3, height=48, width=80, photometric=False, curved=1.0,
+                          slant=2.0)  # fmt: skip
+    lo, hi = cfg.disparity_range
+    surfaces = synthetic._make_surfaces(np.random.default_rng(0), 48, 80, lo, hi, cfg)
+    assert sum(s.band is not None for s in surfaces) > 10  # curved shapes made of facets
+    assert all(s.plane[1] <= 0.3 for s in surfaces)  # right-view maps stay one-to-one
+    seams = []
+    for i in range(len(cfg)):
+        s = cfg[i]
+        d = s["disparity"]
+        # Within range, up to fillPoly rasterising a fraction of a pixel past a shape.
+        assert lo - 0.25 <= d.min() and d.max() <= hi + 0.25
+        err = reprojection_error(s)
+        assert err.mean() < 4, (i, err.mean())
+        assert (err > 20).mean() < 0.02, (i, (err > 20).mean())
+        assert reprojection_error(s, d + 0.5).mean() > 1.3 * err.mean()
+        # Seams between facets are not occlusions: hardly any occluded pixel has
+        # its own disparity at both right-view pixels around x - d.
+        xr = np.arange(80)[None] - d
+        x0 = np.clip(np.floor(xr), 0, 79).astype(int)
+        left_of = np.take_along_axis(s["disparity_right"], x0, 1)
+        right_of = np.take_along_axis(s["disparity_right"], np.clip(x0 + 1, 0, 79), 1)
+        same = (np.abs(left_of - d) < 0.05) & (np.abs(right_of - d) < 0.05)
+        seams.append((same & ~s["nocc"] & (xr >= 0) & (xr <= 79)).mean())
+    # About 1e-4 (surfaces meeting at equal depth); 4e-3 if facets had their own ids.
+    assert np.mean(seams) < 1e-3, seams
+
+
+def test_slant_scales_the_shapes_slopes():
+    from nbs_jax.data import synthetic
+
+    def slopes(slant):
+        cfg = SyntheticStereo(height=48, width=80, max_disp=16, max_shapes=12, slant=slant)
+        out = []
+        for seed in range(4):
+            surfaces = synthetic._make_surfaces(np.random.default_rng(seed), 48, 80, 1.0, 16.0, cfg)
+            out.append(np.array([s.plane[1:] for s in surfaces]))
+        return out
+
+    # slant=0: every shape is fronto-parallel (only background and ground tilt).
+    for planes in slopes(0.0):
+        assert (np.abs(planes).max(1) == 0).sum() >= len(planes) - 2
+    steep = np.concatenate(slopes(3.0))
+    assert steep[:, 0].max() <= 0.3
+    # Medians: the shapes' slopes (the ground plane's steep c is an outlier),
+    # less than 3x since the [min_disp, max_disp] room flattens some.
+    tilt = np.median(np.abs(steep).max(1))
+    assert tilt > 1.6 * np.median(np.abs(np.concatenate(slopes(1.0))).max(1))
+
+
+def test_novel_texture_has_other_statistics():
+    from nbs_jax.data import synthetic
+
+    bank, novel = synthetic._texture_bank(), synthetic._novel_bank()
+
+    def flat(fields):  # share of pixels without a grey-level step to the right neighbour
+        return float((np.abs(np.diff(fields.astype(np.int16), axis=-1)) <= 1).mean())
+
+    assert flat(novel["cells"]) > 2 * max(flat(bank["noise"]), flat(bank["blobs"]))
+    assert flat(novel["scribbles"]) > 2 * max(flat(bank["noise"]), flat(bank["blobs"]))
+    # Three-colour palettes: the middle knot leaves the line between the ends.
+    cfg = SyntheticStereo(height=48, width=80, texture="novel", max_shapes=12)
+    surfaces = synthetic._make_surfaces(np.random.default_rng(1), 48, 80, 1.0, 16.0, cfg)
+    bent = [np.abs(s.palette[:, 0].astype(float) - np.linspace(s.palette[0, 0], s.palette[-1, 0],
+                   256)).max() for s in surfaces]  # fmt: skip
+    assert max(bent) > 20
+    # Only repetitive texture (repeat=0.15 here) still comes from the training bank.
+    assert not any(np.shares_memory(s.field, bank[k]) for s in surfaces for k in ("noise", "blobs"))
+    assert any(np.shares_memory(s.field, novel["cells"]) for s in surfaces)
+    # repeat=1: the training bank's gratings; weak=1: low-contrast palettes.
+    rep = SyntheticStereo(height=48, width=80, texture="novel", weak=0, repeat=1)
+    surfaces = synthetic._make_surfaces(np.random.default_rng(1), 48, 80, 1.0, 16.0, rep)
+    assert all(np.shares_memory(s.field, bank["repeat"]) for s in surfaces)
+    weak = SyntheticStereo(height=48, width=80, texture="novel", weak=1, repeat=0)
+    surfaces = synthetic._make_surfaces(np.random.default_rng(1), 48, 80, 1.0, 16.0, weak)
+    assert all(np.ptp(s.palette.astype(int), 0).max() <= 17 for s in surfaces)
+    # Scenes render, are textured and are learnable pairs (no aliasing).
+    src = SyntheticStereo(length=4, seed=6, height=48, width=80, texture="novel", photometric=False)
+    for i in range(len(src)):
+        s = src[i]
+        assert s["left"].std() > 5
+        err = reprojection_error(s)
+        assert (
+            err.mean() < 4 and reprojection_error(s, s["disparity"] + 0.5).mean() > 1.3 * err.mean()
+        )
+
+
+def test_dots_probability():
+    from nbs_jax.data import synthetic
+
+    # dots=1 is exactly the texture="dots" scenes ...
+    a = SyntheticStereo(length=3, seed=4, height=32, width=64, dots=1.0)
+    b = SyntheticStereo(length=3, seed=4, height=32, width=64, texture="dots")
+    for i in range(3):
+        assert _digest(a[i]) == _digest(b[i])
+    # ... and dots=0.5 makes some scenes random-dot stereograms, not all.
+    cfg = SyntheticStereo(height=32, width=64, dots=0.5, texture="novel")
+    kinds = []
+    for seed in range(16):
+        surfaces = synthetic._make_surfaces(np.random.default_rng(seed), 32, 64, 1.0, 16.0, cfg)
+        kinds.append(all(s.field is synthetic._dot_field() for s in surfaces))
+    assert 0 < sum(kinds) < len(kinds)
+
+
+def test_thin_sets_the_share_of_thin_bars():
+    from nbs_jax.data import synthetic
+
+    def bars(thin, n=200):
+        rng = np.random.default_rng(0)
+        count = 0
+        for _ in range(n):
+            pts = synthetic._shape(rng, 20.0, thin)
+            sides = np.linalg.norm(pts[[1, 2]] - pts[[0, 1]], axis=1) if len(pts) == 4 else None
+            count += sides is not None and sides.min() <= 16 and sides.max() >= 40
+        return count / n
+
+    assert bars(1.0) == 1.0 and bars(0.0) == 0.0
+    assert 0.08 < bars(None) < 0.25  # the default mix: 15% bars
+    src = SyntheticStereo(length=2, seed=1, height=64, width=128, max_disp=16, thin=1.0)
+    assert src[0]["left"].shape == (64, 128, 3)
+
+
+@pytest.mark.parametrize("size", [(64, 128), (128, 256)])
+def test_hard_scenes_render(size):
+    from nbs_jax.data import check_sample
+    from nbs_jax.data.synthetic import HARD_SPEC_KEYS
+
+    h, w = size
+    src = SyntheticStereo.from_spec(
+        f"3@seed=2000003,h={h},w={w},max_disp={w // 8},{HARD_SPEC_KEYS}"
+    )
+    for i in range(len(src)):
+        s = src[i]
+        check_sample(s)
+        assert s["left"].shape == s["right"].shape == (h, w, 3)
+        assert s["left"].std() > 5 and 0.3 < s["nocc"].mean() < 1.0

@@ -10,7 +10,7 @@ import pytest
 from nbs_jax import demo, viz
 from nbs_jax.config import load_config
 from nbs_jax.errors import ConfigError
-from nbs_jax.eval import baselines
+from nbs_jax.eval import baselines, probes
 
 
 def test_plan_scales_every_length_with_the_budget():
@@ -73,7 +73,11 @@ def test_demo_trains_evaluates_and_leaves_a_usable_checkpoint(tmp_path):
     # A record every 5 steps: the means over the first and last 50 steps are
     # steady enough to compare (one 25-step record is noisy at batch 8).
     result = demo.run(
-        tmp_path, 2.0, overrides=["train.log_every=5"], progress=False, echo=lambda _: None
+        tmp_path,
+        2.0,
+        overrides=["train.log_every=5", "demo.probe_pairs=4"],
+        progress=False,
+        echo=lambda _: None,
     )
     assert result.finished
 
@@ -95,6 +99,20 @@ def test_demo_trains_evaluates_and_leaves_a_usable_checkpoint(tmp_path):
     assert 0 < results["sgbm"]["density"] < 1
     assert len(list(tmp_path.glob("*_color.png"))) == viz.FIGURE_PAIRS
     assert (tmp_path / "loss_curve.png").stat().st_size > 0
+
+    # The probes: the harder set's three rows, the held-out scenes at 2x run
+    # end to end at their own size, and the confidence's AUCs.
+    assert set(results["hard"]) == set(demo.ROWS)
+    assert np.isfinite(results["hard"]["model"]["all"]["epe"])
+    at_2x = results["resolution"]["scales"]["2x"]
+    assert at_2x["size"] == [128, 256] and at_2x["max_disp"] == 32
+    for row in (*probes.MODES, "constant", "sgbm"):
+        assert np.isfinite(at_2x[row]["all"]["epe"]), row
+        assert np.isfinite(results["resolution"]["epe_ratio"][row]), row
+    assert set(results["confidence"]) == {"demo", "dots", "hard"}
+    for row in results["confidence"].values():
+        assert row["pairs"] == 4 and row["oracle"] < row["random"]
+        assert np.isfinite(row["lr-check"])
 
     predictor = Predictor.from_checkpoint(tmp_path)
     h, w = predictor.resolution

@@ -147,6 +147,26 @@ def test_rope_values_needs_rope():
     assert np.isfinite(out).all() and np.abs(out - forward(cfg, params)).max() > 1e-2
 
 
+def test_rope_only_positions_have_no_grid_yet_see_position_and_run_at_2x():
+    """model.absolute_pos=false: no learned grid; RoPE alone tells tokens apart
+    (on a pair that is the same in every column, the output still varies along
+    x), and a pair at twice the size runs end to end at its own size."""
+    with pytest.raises(ConfigError, match="model.rope=true"):
+        build_model(config("model.absolute_pos=false"))
+    cfg = config("model.rope=true", "model.absolute_pos=false")
+    params = random_params(cfg)
+    assert "pos_embed" not in params["encoder"]
+    grid = count_params(random_params(config("model.rope=true"))) - count_params(params)
+    assert grid == cfg.model.pos_grid**2 * params["encoder"]["cls_token"].shape[0]
+    column = jax.random.uniform(jax.random.key(3), (1, 56, 1, 3))
+    flat = jnp.broadcast_to(column, (1, 56, 84, 3))
+    out = np.asarray(build_model(cfg).apply({"params": params}, flat, flat))
+    assert np.isfinite(out).all() and out.std(axis=2).mean() > 1e-3
+    left, right = (jnp.repeat(jnp.repeat(x, 2, 1), 2, 2) for x in images())
+    big = np.asarray(build_model(cfg).apply({"params": params}, left, right))
+    assert big.shape == (1, 112, 168) and np.isfinite(big).all()
+
+
 def _captured_logits(qk_norm, x):
     width = x.shape[-1]
     cfg = ModelConfig(width, 1, 2, 2 * width, qk_norm=qk_norm)

@@ -182,6 +182,8 @@ def fixed_pos_grid(config: ConfigDict, params: Any, resolution: tuple[int, int])
     """{token grid: the positional grid resampled to it}, for `fixed_grids`."""
     p = config.model.patch_size
     grid = (resolution[0] // p, resolution[1] // p)
+    if "pos_embed" not in params["encoder"]:  # model.absolute_pos=false: RoPE only
+        return {}
     table = np.asarray(params["encoder"]["pos_embed"], np.float32)
     return {grid: np.asarray(resample_grid(jnp.asarray(table), grid), np.float32)}
 

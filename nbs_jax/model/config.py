@@ -146,6 +146,7 @@ class ModelConfig:
     patch_size: int = 14
     num_registers: int = 4
     pos_grid: int = 148
+    absolute_pos: bool = True
     global_layers: tuple[int, ...] = ()
     view_embedding: bool = True
     layerscale_init: float = 1e-5
@@ -197,6 +198,10 @@ class ModelConfig:
         if self.width % self.num_heads:
             raise ConfigError(f"width {self.width} is not divisible by num_heads {self.num_heads}")
         checkpoint_policy(self.remat_policy)  # a bad name fails at build, not at trace
+        if not self.absolute_pos and not self.rope:
+            raise ConfigError(
+                "model.absolute_pos=false leaves the tokens without positions: set model.rope=true"
+            )
         if self.rope_values and not self.rope:
             raise ConfigError("model.rope_values uses RoPE's tables: set model.rope=true")
         if self.pos_init not in ("normal", "sincos"):
@@ -268,6 +273,7 @@ class ModelConfig:
             patch_size=int(m.patch_size),
             num_registers=int(m.num_registers),
             pos_grid=int(m.pos_grid),
+            absolute_pos=bool(m.get("absolute_pos", True)),
             global_layers=global_layers(m.attention_schedule, size.depth),
             view_embedding=bool(m.view_embedding),
             layerscale_init=float(m.layerscale_init),

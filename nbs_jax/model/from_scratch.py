@@ -26,6 +26,14 @@ ablations); `benchmarks/matching_ladder.py` measures each.
   linearly in the attention weights. A stereo model trained from scratch
   otherwise has to learn disparity as the difference of two learnt absolute
   position codes. No pretrained ViT has it.
+- `absolute_pos=False`: no learned positional grid at all; positions come from
+  RoPE alone (`rope` required). RoPE's coordinates are normalised per axis and
+  the disparity is predicted in units of the width, so a pair at k times the
+  training size reads the same offsets as at 1x: what breaks `resolution=
+  "input"` runs at other sizes is the learned grid, resampled to a token grid
+  it was never trained on (`benchmarks/resolution.py`). Use it from scratch
+  whenever the model must run at sizes it was not trained at; a DINOv2
+  encoder needs its grid.
 - `pos_init` "sincos" (`model.init.pos_embed`): a 2D sine-cosine grid (MAE)
   with RMS `pos_init_std`, whose low frequencies are nearly linear in
   position, so that an attention-weighted mean of positions reads out as an

@@ -154,13 +154,14 @@ class Encoder(nn.Module):
         x = PatchEmbed(p, d, cfg.dtype, name="patch_embed")(x.reshape(b * v, height, width, c))
         x = x.reshape(b, v, h * w, d)
 
-        pos_init = from_scratch.pos_grid_init(cfg.pos_init, cfg.pos_init_std)
-        pos = self.param(
-            "pos_embed",
-            logical(pos_init, (None, None, "embed")),
-            (cfg.pos_grid, cfg.pos_grid, d),
-        )
-        x = x + resample_grid(pos, (h, w)).reshape(1, 1, h * w, d).astype(cfg.dtype)
+        if cfg.absolute_pos:
+            pos_init = from_scratch.pos_grid_init(cfg.pos_init, cfg.pos_init_std)
+            pos = self.param(
+                "pos_embed",
+                logical(pos_init, (None, None, "embed")),
+                (cfg.pos_grid, cfg.pos_grid, d),
+            )
+            x = x + resample_grid(pos, (h, w)).reshape(1, 1, h * w, d).astype(cfg.dtype)
 
         cls = self.param("cls_token", logical(nn.initializers.normal(1e-6), ("embed",)), (d,))
         prefix = cls[None]
