@@ -126,6 +126,10 @@ def base_config() -> ConfigDict:
     # for models trained from scratch, e.g. the CPU demo, whose errors are
     # large enough for a ranking to matter.
     c.model.decoder.confidence = False
+    # > 0: the head also reads this many channels of features of the left
+    # image at full resolution (not in the paper; for models trained from
+    # scratch whose disparity edges bleed: nbs_jax.model.dpt).
+    c.model.decoder.image_guide = 0
 
     c.loss = ConfigDict()
     c.loss.gm_weight = 1.0  # paper: plain sum of L1 and gradient matching

@@ -168,6 +168,39 @@ def test_decoder_strips_equal_the_whole_tail(tiny):
     np.testing.assert_allclose(np.asarray(tiled), np.asarray(expected), rtol=1e-6, atol=1e-5)
 
 
+def test_image_guide_feeds_the_left_image_to_the_head_whole_or_in_strips():
+    """model.decoder.image_guide: a full-resolution convolution of the left
+    image enters the head beside head_conv1's output; strips (with their halo)
+    give the map of the whole tail, and the image reaches the output by that
+    path too, not only through the encoder."""
+    cfg = tiny_config("model.decoder.image_guide=4", "model.decoder.confidence=true")
+    params = random_params(cfg)
+    assert params["decoder"]["guide_conv"]["kernel"].shape == (3, 3, 3, 4)
+    f = params["decoder"]["head_conv1"]["kernel"].shape[-1]
+    assert params["decoder"]["head_conv2"]["kernel"].shape[2] == f + 4
+    assert params["decoder"]["scale_conv2"]["kernel"].shape[2] == f + 4
+    left, right = images((1, 56, 84, 3))
+    whole = jax.jit(build_model(cfg).apply, static_argnames="log_scale")
+    strips = build_model(
+        tiny_config(
+            "model.decoder.image_guide=4",
+            "model.decoder.confidence=true",
+            "model.decoder.tile_pixels=1",
+            "model.decoder.tile_rows=12",
+        )
+    )
+    expected = whole({"params": params}, left, right, log_scale=True)
+    tiled = jax.jit(strips.apply, static_argnames="log_scale")(
+        {"params": params}, left, right, log_scale=True
+    )
+    for a, b in zip(tiled, expected, strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-5)
+    blind = jax.tree.map(np.array, params)
+    blind["decoder"]["guide_conv"]["kernel"][:] = 0
+    without = whole({"params": blind}, left, right, log_scale=True)
+    assert np.abs(np.asarray(without[0]) - np.asarray(expected[0])).max() > 1e-3
+
+
 def test_remat_gives_the_same_gradients(tiny):
     config, model, params = tiny
     left, right = images((1, 28, 42, 3))

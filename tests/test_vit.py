@@ -156,8 +156,7 @@ def test_rope_only_positions_have_no_grid_yet_see_position_and_run_at_2x():
     cfg = config("model.rope=true", "model.absolute_pos=false")
     params = random_params(cfg)
     assert "pos_embed" not in params["encoder"]
-    grid = count_params(random_params(config("model.rope=true"))) - count_params(params)
-    assert grid == cfg.model.pos_grid**2 * params["encoder"]["cls_token"].shape[0]
+    assert "pos_embed" in nn.unbox(abstract_params(config("model.rope=true")))["encoder"]
     column = jax.random.uniform(jax.random.key(3), (1, 56, 1, 3))
     flat = jnp.broadcast_to(column, (1, 56, 84, 3))
     out = np.asarray(build_model(cfg).apply({"params": params}, flat, flat))

@@ -188,6 +188,8 @@ class ModelConfig:
     decoder_remat: bool = False
     # A second output, the log-scale of the disparity's error (nbs_jax.model.dpt).
     decoder_confidence: bool = False
+    # Image features in the head, channels (0: off, the paper's; nbs_jax.model.dpt).
+    decoder_image_guide: int = 0
 
     # Sow the q and k of global blocks into "intermediates", for the attention
     # auxiliary loss and the routing diagnostic (nbs_jax.routing). Set by the
@@ -304,6 +306,7 @@ class ModelConfig:
             decoder_tile_rows=int(dec.tile_rows),
             decoder_remat=bool(dec.remat),
             decoder_confidence=bool(dec.confidence),
+            decoder_image_guide=int(dec.get("image_guide", 0)),
         )
         unknown = set(overrides) - set(fields) - {"capture_qk"}
         if unknown:

@@ -24,6 +24,18 @@ demo, `--set model.decoder.confidence=true`), whose errors vary enough
 across an image for a per-pixel confidence to pay; the paper's
 DINOv2-started configs keep its head as published.
 
+`image_guide` (`model.decoder.image_guide`, channels; 0 in the paper's
+configs) gives the head the left image itself: a 3x3 convolution of the image
+at full resolution to that many channels, ReLU, concatenated with head_conv1's
+resized output before head_conv2 (and scale_conv2). Every other input of the
+head comes from patch tokens upsampled 8 x (patch 8) or 14 x, so without it a
+disparity edge can only be as sharp as the tokens encode it: on the demo's
+held-out pairs the pixels within 3 px of a disparity edge (23 %) hold 64 % of
+the pixels off by more than 2 px. Use it for models trained from scratch
+whose edges bleed; the paper's DINOv2-started configs keep their head. The
+guide is computed whole (k channels at full resolution) also when the tail
+is tiled, and its rows are cut into the strips.
+
 Bilinear resizes use half-pixel centres (as jax.image.resize) where the torch
 reference uses align_corners=True; the decoder is trained from scratch, so
 nothing has to match it numerically.
@@ -251,6 +263,7 @@ class DPT(nn.Module):
     tile_rows: int = 128
     remat: bool = False  # rematerialise the fusion blocks and the head (docstring)
     confidence: bool = False  # the log-scale head (module docstring)
+    image_guide: int = 0  # channels of the image features in the head (module docstring)
     dtype: jnp.dtype = jnp.float32
 
     def setup(self):
@@ -288,6 +301,8 @@ class DPT(nn.Module):
             kernel_init=nn.initializers.normal(1e-3),
             bias_init=nn.initializers.constant(logit),
         )
+        if self.image_guide:
+            self.guide_conv = _conv(self.image_guide, 3, dtype)
         if self.confidence:
             self.scale_conv2 = _conv(32, 3, dtype)
             self.scale_conv3 = _conv(
@@ -303,12 +318,19 @@ class DPT(nn.Module):
         return float(self.negative_range) if self.output == "signed" else 0.0
 
     def __call__(
-        self, tokens: Sequence[jax.Array], grid: tuple[int, int]
+        self, tokens: Sequence[jax.Array], grid: tuple[int, int], image: jax.Array | None = None
     ) -> jax.Array | tuple[jax.Array, jax.Array]:
-        """tokens: four (B, h*w, D) patch-token maps. Returns normalised disparity
-        (B, h*p, w*p) in (0, 1) ("positive") or (-a, 1) ("signed"), in float32;
-        with `confidence`, the pair (normalised disparity, log(b / W))."""
+        """tokens: four (B, h*w, D) patch-token maps; image: the left view
+        (B, h*p, w*p, 3) in [0, 1], read with `image_guide` only. Returns
+        normalised disparity (B, h*p, w*p) in (0, 1) ("positive") or (-a, 1)
+        ("signed"), in float32; with `confidence`, the pair (normalised
+        disparity, log(b / W))."""
         h, w = grid
+        guide = None
+        if self.image_guide:
+            if image is None:
+                raise ConfigError("model.decoder.image_guide needs the image: DPT(..., image=left)")
+            guide = nn.relu(self.guide_conv((image * 2 - 1).astype(self.dtype)))
         feats = []
         for i, (t, project) in enumerate(zip(tokens, self.project, strict=True)):
             x = project(t.reshape(t.shape[0], h, w, t.shape[-1]))
@@ -324,14 +346,14 @@ class DPT(nn.Module):
         out_hw = (h * self.patch_size, w * self.patch_size)
         if 0 < self.tile_pixels < out_hw[0] * out_hw[1]:
             x = self.fusion[0](path, feats[0], size0, False)
-            out = self._tiled_tail(x, size0, out_hw)
+            out = self._tiled_tail(x, size0, out_hw, guide)
         else:
             path = self.fusion[0](path, feats[0], size0, True)
 
-            def head(mdl: DPT, path: jax.Array) -> jax.Array:
-                return mdl._outputs(_resize(mdl.head_conv1(path), out_hw))
+            def head(mdl: DPT, path: jax.Array, guide: jax.Array | None) -> jax.Array:
+                return mdl._outputs(_resize(mdl.head_conv1(path), out_hw), guide)
 
-            out = (nn.checkpoint(head) if self.remat else head)(self, path)
+            out = (nn.checkpoint(head) if self.remat else head)(self, path, guide)
         normalised = out[..., 0]
         if self.output == "signed":
             a = self._signed_range()
@@ -340,11 +362,13 @@ class DPT(nn.Module):
             return normalised, out[..., 1]
         return normalised
 
-    def _outputs(self, x: jax.Array) -> jax.Array:
+    def _outputs(self, x: jax.Array, guide: jax.Array | None = None) -> jax.Array:
         """The head after the resize: head_conv1's output at the output's size
         (B, rows, W, F/2) -> (B, rows, W, K) float32: normalised disparity in
         (0, 1), then with `confidence` log(b / W). One array, so that the tiled
         tail's strips carry both outputs."""
+        if guide is not None:  # the image features of the same rows
+            x = jnp.concatenate([x, guide.astype(x.dtype)], axis=-1)
         disparity = self.head_conv3(nn.relu(self.head_conv2(x))).astype(jnp.float32)
         outputs = [jax.nn.sigmoid(disparity)]
         if self.confidence:
@@ -352,10 +376,15 @@ class DPT(nn.Module):
         return jnp.concatenate(outputs, axis=-1)
 
     def _tiled_tail(
-        self, x: jax.Array, size0: tuple[int, int], out_hw: tuple[int, int]
+        self,
+        x: jax.Array,
+        size0: tuple[int, int],
+        out_hw: tuple[int, int],
+        guide: jax.Array | None = None,
     ) -> jax.Array:
         """fusion_0's resize and out_conv, head_conv1, the resize to `out_hw` and
-        `_outputs`, in row strips: x (B, h4, w4, F) -> (B, H, W, K)."""
+        `_outputs`, in row strips: x (B, h4, w4, F) -> (B, H, W, K); `guide`
+        (B, H, W, k), whole, is cut into the same strips."""
         s = self.tile_rows
         halo = jnp.arange(s + 2, dtype=jnp.int32) - 1  # rows a 3x3 conv reads for s rows
 
@@ -371,7 +400,9 @@ class DPT(nn.Module):
 
         def output(mdl: DPT, start: jax.Array) -> jax.Array:
             # s rows of the normalised disparity (and log-scale)
-            return mdl._outputs(_resize_rows(head, start + halo, out_hw))[:, 1:-1]
+            rows = start + halo
+            strip = None if guide is None else _resize_rows(guide, rows, out_hw)
+            return mdl._outputs(_resize_rows(head, rows, out_hw), strip)[:, 1:-1]
 
         return _strips(output, self, out_hw[0], s, self.remat)
 

@@ -39,6 +39,7 @@ def build_decoder(config: ModelConfig, **kwargs: Any) -> DPT:
         tile_rows=config.decoder_tile_rows,
         remat=config.decoder_remat,
         confidence=config.decoder_confidence,
+        image_guide=config.decoder_image_guide,
         dtype=config.dtype,
         **kwargs,
     )
@@ -86,7 +87,7 @@ class NBS(nn.Module):
         layers = Encoder(c, name="encoder")(images, c.decoder_layers)
         left_patches = [t[:, 0, c.prefix :] for t in layers]
         grid = (left.shape[1] // c.patch_size, left.shape[2] // c.patch_size)
-        out = build_decoder(c, name="decoder")(left_patches, grid)
+        out = build_decoder(c, name="decoder")(left_patches, grid, left)
         width = left.shape[2]
         if not c.decoder_confidence:
             return out * width
