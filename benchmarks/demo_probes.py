@@ -40,10 +40,34 @@ def run_config(workdir: Path):
     return ConfigDict(saved)
 
 
+def also(workdir: Path, spec: str) -> dict:
+    """{mode: score} of a checkpoint on a synthetic spec, in both modes."""
+    from nbs_jax.data.synthetic import SyntheticStereo
+    from nbs_jax.eval.probes import MODES, score
+    from nbs_jax.inference import Predictor
+
+    source = SyntheticStereo.from_spec(spec)
+    out = {}
+    for mode in MODES:
+        predictor = Predictor.from_checkpoint(
+            workdir, resolution="input" if mode == "input" else None
+        )
+        out[mode] = score(source, lambda s, p=predictor: p(s["left"], s["right"]).disparity)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="NAME=WORKDIR")
     parser.add_argument("--json", help="also write every run's blocks here")
+    parser.add_argument(
+        "--also",
+        action="append",
+        default=[],
+        help="NAME=SPEC: a synthetic set of any size, scored with resolution='input' and "
+        "the native one (e.g. the 185x125 pairs: '32@seed=1000003,h=125,w=185,"
+        "min_disp=1.8,max_disp=15')",
+    )
     args = parser.parse_args()
 
     from nbs_jax import demo
@@ -70,6 +94,17 @@ def main() -> None:
             print(f"{name:<16}{row:<10}{cells}")
 
     print("\n" + demo.format_probes(blocks))
+    if args.also:
+        print("\nEPE px / bad@2 % (all pixels) on other sets, run at their own size and native")
+        for item in args.also:
+            set_name, _, spec = item.partition("=")
+            for name, path in (r.rpartition("=")[::2] for r in args.runs):
+                row = also(Path(path), spec)
+                blocks[name].setdefault("also", {})[set_name] = {"data": spec, **row}
+                cells = "".join(
+                    f"{row[m]['all']['epe']:>8.3f}{row[m]['all']['bad2']:>8.2f}" for m in row
+                )
+                print(f"{name:<16}{set_name:<16}{'input, native':>16}{cells}")
     if args.json:
         Path(args.json).write_text(json.dumps(blocks, indent=2))
 

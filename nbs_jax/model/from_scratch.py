@@ -28,11 +28,11 @@ ablations); `benchmarks/matching_ladder.py` measures each.
   position codes. No pretrained ViT has it.
 - `absolute_pos=False`: no learned positional grid at all; positions come from
   RoPE alone (`rope` required). RoPE's coordinates are normalised per axis and
-  the disparity is predicted in units of the width, so a pair at k times the
-  training size reads the same offsets as at 1x: what breaks `resolution=
-  "input"` runs at other sizes is the learned grid, resampled to a token grid
-  it was never trained on (`benchmarks/resolution.py`). Use it from scratch
-  whenever the model must run at sizes it was not trained at; a DINOv2
+  the disparity is predicted in units of the width, so nothing in the model
+  is tied to the token grid it was trained on, and a stereo model has no use
+  for absolute position: matching needs offsets, which RoPE (and
+  `rope_values`) carry. In the demo it also learns faster (docs/
+  from_scratch.md). Use it whenever no pretrained encoder is loaded; a DINOv2
   encoder needs its grid.
 - `pos_init` "sincos" (`model.init.pos_embed`): a 2D sine-cosine grid (MAE)
   with RMS `pos_init_std`, whose low frequencies are nearly linear in
