@@ -23,17 +23,17 @@ def get_config() -> ConfigDict:
     c.model.size = "test"  # overridden by the explicit sizes below
     c.model.width, c.model.depth, c.model.num_heads, c.model.mlp_dim = 128, 6, 4, 256
     c.model.patch_size = 8
-    c.model.pos_grid = 16  # the 8 x 16 token grid, resampled as usual
     c.model.num_registers = 1
     c.model.layerscale_init = 1.0
     c.model.attention_schedule = (1, 3, 5)
     c.model.decoder.features = 16
     c.model.decoder.out_channels = (32, 64, 96, 128)
     c.model.decoder.layers = (1, 3, 4, 5)
+    c.model.decoder.confidence = True  # the learned confidence, nbs predict's *_conf
     # From-scratch options (benchmarks/matching_ladder.py; see the docstring).
     c.model.rope = True
     c.model.rope_values = True
-    c.model.init.pos_embed_std = 1.0
+    c.model.absolute_pos = False  # positions from RoPE alone: no learned grid
     c.model.init.view_embed_std = 1.0
     c.model.init.mimetic_qk = 1.0
     c.model.init.mimetic_vo = 0.5
