@@ -4,7 +4,9 @@ confidence. What `nbs demo` writes into results.json, as tables.
     python benchmarks/demo_probes.py base=runs/base rope=runs/rope [--json out.json]
 
 Each argument is NAME=WORKDIR of a finished `nbs demo` (or `nbs train
---config demo_cpu`) run; runs saved before `demo.probe_pairs` existed get
+--config demo_cpu`) run. A run whose results.json holds `nbs demo`'s probes
+is tabulated from it (`--recompute` probes it again: the same figures);
+others are probed here, those saved before `demo.probe_pairs` existed with
 the demo config's probe settings. Per run (`nbs_jax.demo.probe`):
 
 1. the demo's 64 held-out pairs (seed 1000003) and the harder held-out set
@@ -61,6 +63,11 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", help="NAME=WORKDIR")
     parser.add_argument("--json", help="also write every run's blocks here")
     parser.add_argument(
+        "--recompute",
+        action="store_true",
+        help="probe every run again, also those whose results.json holds nbs demo's probes",
+    )
+    parser.add_argument(
         "--also",
         action="append",
         default=[],
@@ -78,8 +85,15 @@ def main() -> None:
         name, _, path = item.rpartition("=")
         workdir = Path(path).resolve()
         config = run_config(workdir)
-        held_out, _ = demo.evaluate_rows(config, workdir, progress=False)
-        blocks[name] = {"held_out": held_out, **demo.probe(config, workdir, progress=False)}
+        saved = workdir / "results.json"
+        results = json.loads(saved.read_text()) if saved.is_file() else {}
+        if "resolution" in results and not args.recompute:  # nbs demo's own probes
+            held_out = {row: results[row] for row in demo.ROWS}
+            probes = {key: results[key] for key in ("hard", "resolution", "confidence")}
+        else:
+            held_out, _ = demo.evaluate_rows(config, workdir, progress=False)
+            probes = demo.probe(config, workdir, progress=False)
+        blocks[name] = {"held_out": held_out, **probes}
         steps = json.loads((workdir / "config.json").read_text())["train"]["steps"]
         print(f"{name}: {workdir}, {steps} steps; load average {os.getloadavg()[0]:.2f}")
 
