@@ -75,15 +75,16 @@ def resolution_probe(
     (EPE at the largest scale / that scale) / (EPE at 1x): 1 when the error
     grows exactly with the pixel size.
     """
-    from nbs_jax.checkpoint import load_checkpoint
     from nbs_jax.inference import Predictor
 
-    config, _ = load_checkpoint(checkpoint)
-    patch = int(config.model.patch_size)
+    if not modes:
+        raise ConfigError(f"resolution_probe needs at least one of the modes {MODES}")
     predictors = {
         mode: Predictor.from_checkpoint(checkpoint, resolution="input" if mode == "input" else None)
         for mode in modes
     }
+    # The predictors hold the checkpoint's config: no third restore for the patch size.
+    patch = int(next(iter(predictors.values())).config.model.patch_size)
     table: dict[str, dict[str, Any]] = {}
     for scale in scales:
         source = scaled_source(spec, scale, patch)
