@@ -15,12 +15,23 @@ Reading a workdir or a checkpoint root takes the newest step that restores:
 a newer one whose files are unreadable is skipped with a warning (and left
 where it is: reading never moves or deletes anything). A step directory
 named explicitly is read or refused, never replaced by another.
+
+Paths may be local or on an object store (`gs://`, `s3://`: nbs_jax.storage).
+
+Why a restore failed decides what happens (`restore_failure_cause`): only
+damage (missing, truncated or unparseable files) makes a checkpoint corrupt.
+Running out of memory, a permission error, a transient I/O error that
+retries did not clear, or a checkpoint written by other library versions
+says so and leaves the checkpoint alone: it may well be good.
 """
 
 from __future__ import annotations
 
+import errno
+import json
 import logging
 import sys
+from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +44,7 @@ from etils import epath
 from nbs_jax.config import ConfigDict, config_from_dict, config_to_dict
 from nbs_jax.errors import CheckpointError
 from nbs_jax.model.scan import layout_of, relayout
+from nbs_jax.storage import RunPath, run_path
 
 CHECKPOINT_SUBDIR = "checkpoints"
 
@@ -41,10 +53,126 @@ class CorruptCheckpoint(CheckpointError):
     """A checkpoint's files cannot be read back (truncated, half-deleted, bad JSON)."""
 
 
+class RestoreFailure(CheckpointError):
+    """A checkpoint that may be good could not be restored (out of memory, no
+    permission, the store unreachable, other library versions): nothing was
+    moved. `cause` is one of `RESTORE_CAUSES`."""
+
+    def __init__(self, message: str, cause: str):
+        super().__init__(message)
+        self.cause = cause
+
+
+# What each cause means to the user, and what to do about it.
+RESTORE_CAUSES = {
+    "memory": "out of memory while restoring; free host or device memory, or resume on a "
+    "mesh with more devices (the checkpoint restores onto any mesh)",
+    "permission": "permission denied; check the credentials and the access rights to the workdir",
+    "transient": "the storage did not answer after retries; rerun once it is reachable",
+    "version": "it was written by other library versions",
+    "unknown": "an unexpected error; if its files are damaged, move it aside by hand and rerun",
+}
+
+_MEMORY = ("out of memory", "resource_exhausted: out of memory", "oom when allocating",
+           "failed to allocate", "cannot allocate memory")  # fmt: skip
+_PERMISSION = ("permission denied", "permission_denied", "access denied", "forbidden",
+               "unauthenticated", "401 ", "403 ", "insufficient permission")  # fmt: skip
+_TRANSIENT = ("unavailable", "deadline_exceeded", "deadline exceeded", "timed out", "timeout",
+              "connection reset", "connection refused", "connection aborted", "temporarily",
+              "try again", "503 ", "502 ", "500 ", "429 ", "too many requests",
+              "resource_exhausted")  # fmt: skip
+_DAMAGE = ("data_loss", "not_found", "not found", "no such file", "does not exist", "corrupt",
+           "truncat", "unexpected end", "end of file", "eof", "failed to decode", "error decoding",
+           "decode", "parse", "expecting value", "unterminated", "invalid", "incomplete checkpoint",
+           "checksum", "crc", "unpickl", "missing")  # fmt: skip
+_TRANSIENT_ERRNOS = {errno.EIO, errno.EAGAIN, errno.ETIMEDOUT, errno.ECONNRESET, errno.EBUSY}
+
+
+def _chain(error: BaseException | None):
+    seen = set()
+    while error is not None and id(error) not in seen:
+        seen.add(id(error))
+        yield error
+        error = error.__cause__ or error.__context__
+
+
+def restore_failure_cause(error: BaseException) -> str:
+    """Why a restore raised `error`: "corrupt" (the files are damaged),
+    "memory", "permission", "transient" or "unknown". Checked in that order of
+    precedence, memory first: what is not positively damage is never called
+    damage, so a good checkpoint is never moved aside."""
+    chain = list(_chain(error))
+    texts = [f"{type(e).__name__}: {e}".lower() for e in chain]
+
+    def has(needles) -> bool:
+        return any(n in t for t in texts for n in needles)
+
+    if any(isinstance(e, MemoryError) for e in chain) or has(_MEMORY):
+        return "memory"
+    if any(isinstance(e, PermissionError) for e in chain) or has(_PERMISSION):
+        return "permission"
+    if any(isinstance(e, ConnectionError | TimeoutError) for e in chain) or any(
+        isinstance(e, OSError) and e.errno in _TRANSIENT_ERRNOS for e in chain
+    ):
+        return "transient"
+    if has(_TRANSIENT):
+        return "transient"
+    if any(isinstance(e, CorruptCheckpoint | FileNotFoundError | json.JSONDecodeError | EOFError)
+           for e in chain) or has(_DAMAGE):  # fmt: skip
+        return "corrupt"
+    return "unknown"
+
+
+def restore_error(what: str, error: BaseException) -> CheckpointError:
+    """`what` failed with `error`: a CorruptCheckpoint if the files are damaged,
+    else a RestoreFailure that names the cause (see `restore_failure_cause`)."""
+    cause = restore_failure_cause(error)
+    detail = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+    if cause == "corrupt":
+        return CorruptCheckpoint(f"{what}: {detail}")
+    return RestoreFailure(f"{what}: {RESTORE_CAUSES[cause]} ({type(error).__name__}: {detail})",
+                          cause)  # fmt: skip
+
+
+# Libraries whose file formats a checkpoint depends on (saved in its meta).
+_FORMAT_PACKAGES = ("orbax-checkpoint", "tensorstore", "grain", "jax")
+
+
+def library_versions() -> dict[str, str]:
+    out = {}
+    for name in _FORMAT_PACKAGES:
+        try:
+            out[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
+def version_mismatch(saved: dict[str, str] | None) -> str | None:
+    """ "orbax-checkpoint 0.11.36 (saved) vs 0.12.0 (here), ..." where the
+    libraries that wrote a checkpoint differ from this process's; None if
+    they agree or the checkpoint did not record them."""
+    if not saved:
+        return None
+    here = library_versions()
+    diffs = [f"{k} {saved[k]} (saved) vs {here[k]} (here)" for k in here
+             if k in saved and saved[k] != here[k]]  # fmt: skip
+    return ", ".join(diffs) or None
+
+
+def read_meta(directory: RunPath) -> dict[str, Any] | None:
+    """A step's `meta` item as a dict, or None if it does not read."""
+    try:
+        data = json.loads((directory / "meta" / "metadata").read_text())
+    except Exception:
+        return None
+    return data if isinstance(data, dict) else None
+
+
 def checkpoint_steps(path: str | Path) -> tuple[Path, list[int], bool]:
     """A workdir, a manager root, or a step directory -> (manager root, its
     steps newest first, whether `path` named one step)."""
-    p = Path(path).expanduser().resolve()
+    p = run_path(path)
     if not p.exists():
         raise CheckpointError(f"checkpoint path does not exist: {p}")
     if (p / CHECKPOINT_SUBDIR).is_dir():
@@ -98,7 +226,7 @@ _READ_ONLY_NOTICE = _DropReadOnlyNotice()
 
 
 def manager(root: str | Path, **options: Any) -> ocp.CheckpointManager:
-    root = Path(root).expanduser().resolve()
+    root = run_path(root)
     if not options.get("read_only"):
         return ocp.CheckpointManager(root, options=ocp.CheckpointManagerOptions(**options))
     options.update(create=False, save_interval_steps=0)
@@ -131,7 +259,7 @@ def save_checkpoint(
     """Writes a params-only checkpoint to `<directory>/checkpoints/<step>` (the
     converter's output, tests). Training writes the same layout with more items
     through its own manager."""
-    root = Path(directory).expanduser().resolve() / CHECKPOINT_SUBDIR
+    root = run_path(directory) / CHECKPOINT_SUBDIR
     with manager(root, enable_async_checkpointing=False) as mngr:
         mngr.save(
             step,
@@ -150,8 +278,7 @@ def _read_config(root: Path, step: int) -> ConfigDict:
     try:
         data = restore_items(root, step, config=ocp.args.JsonRestore())
     except Exception as e:  # orbax raises many types for a missing/corrupt item
-        where = root / str(step)
-        raise CorruptCheckpoint(f"cannot read the config of checkpoint {where}: {e}") from e
+        raise restore_error(f"cannot read the config of checkpoint {root / str(step)}", e) from e
     return config_from_dict(data["config"])
 
 
@@ -202,7 +329,7 @@ def load_checkpoint(path: str | Path, config: ConfigDict | None = None) -> tuple
         try:
             restored = restore_items(root, step, params=ocp.args.StandardRestore())
         except Exception as e:
-            raise CorruptCheckpoint(f"cannot restore params from {root / str(step)}: {e}") from e
+            raise restore_error(f"cannot restore params from {root / str(step)}", e) from e
         params = jax.tree.map(np.asarray, restored["params"])
         params = relayout(params, layout_of(params), layout_of(expected))
         check_tree_matches(expected, params, f"checkpoint {root / str(step)}")

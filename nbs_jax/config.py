@@ -216,6 +216,13 @@ def base_config() -> ConfigDict:
     c.train.log_every = 50  # steps between log records (stdout, JSONL, TensorBoard)
     c.train.progress_bar = True
     c.train.tensorboard = True
+    # A step slower than this many times the median of recent steps is logged
+    # as a straggler (0 = off). Steps are timed one behind, costing no overlap.
+    c.train.straggler_factor = 3.0
+    # "START:STOP": a jax.profiler trace of steps START..STOP in <workdir>/profile.
+    c.train.profile = ""
+    # Log every step's sample ids to <workdir>/sample_ids/ (audits the data order).
+    c.train.log_sample_ids = False
 
     # Read by nbs_jax.train.loop: orbax CheckpointManager under <workdir>/checkpoints.
     c.checkpoint = ConfigDict()
@@ -422,7 +429,9 @@ def config_to_dict(config: ConfigDict) -> dict:
 
 
 def save_config(config: ConfigDict, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(config_to_dict(config), indent=2, sort_keys=True))
+    from nbs_jax.storage import run_path  # a local path or an object store's
+
+    run_path(path).write_text(json.dumps(config_to_dict(config), indent=2, sort_keys=True))
 
 
 def _from_jsonable(value: Any) -> Any:

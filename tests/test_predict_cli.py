@@ -210,3 +210,95 @@ def test_a_folder_with_one_bad_file_writes_every_good_pair(checkpoint, tmp_path,
     assert "wrote 2 pairs" in captured.out
     # --fail-fast stops at the bad pair, as a plain error.
     assert main([*argv, "--fail-fast", "-o", str(tmp_path / "fast")]) == 2
+
+
+def count_reads(monkeypatch) -> list[Path]:
+    """The paths nbs_jax.data.io.read_image decodes from now on."""
+    reads, read = [], io.read_image
+
+    def counted(path):
+        reads.append(Path(path))
+        return read(path)
+
+    monkeypatch.setattr(io, "read_image", counted)
+    return reads
+
+
+def test_a_pair_failing_in_the_predictor_or_its_writing_is_skipped(
+    checkpoint, tmp_path, capsys, monkeypatch
+):
+    """A failure inside the predictor ends its iterator and the batch in flight:
+    the batch mate is run again alone and written, the bad pair reported in one
+    line, and the run goes on; each image is still decoded once."""
+    from nbs_jax.commands import predict
+    from nbs_jax.inference.predictor import Predictor
+
+    scenes = ["s0", "s1", "s2", "s3"]
+    for i, scene in enumerate(scenes):
+        write_pair(tmp_path / f"in/{scene}/im0.png", tmp_path / f"in/{scene}/im1.png", seed=i)
+    io.write_image(tmp_path / "in/s1/im0.png", np.zeros((23, 31, 3), np.uint8))
+    forward, write = Predictor.forward, predict._write
+
+    def failing_forward(self, left, right):  # fails for any batch holding the black left image
+        if np.any(np.all(left == 0, axis=(1, 2, 3))):
+            raise ValueError("boom\n" + "XLA detail\n" * 20)
+        return forward(self, left, right)
+
+    def failing_write(out, pair, *args):
+        if pair.name == "s3":
+            raise OSError("[Errno 28] No space left on device")
+        write(out, pair, *args)
+
+    monkeypatch.setattr(Predictor, "forward", failing_forward)
+    monkeypatch.setattr(predict, "_write", failing_write)
+    reads = count_reads(monkeypatch)
+    out = tmp_path / "out"
+    argv = ["predict", "--checkpoint", checkpoint, str(tmp_path / "in"), "-o", str(out),
+            "--batch", "2", "--fx", "50", "--baseline", "0.1"]  # fmt: skip
+    assert main(argv) == 1
+    assert sorted(p.name for p in out.glob("*.pfm")) == ["s0.pfm", "s2.pfm"]
+    assert sorted(p.name for p in out.glob("*.ply")) == ["s0.ply", "s2.ply"]
+    captured = capsys.readouterr()
+    assert "nbs predict: skipped s1: ValueError: boom\n" in captured.err
+    assert "2 of 4 pairs failed:\n  s1: ValueError: boom\n" in captured.err
+    assert "  s3: OSError: [Errno 28] No space left on device\n" in captured.err
+    assert "XLA detail" not in captured.err and "Traceback" not in captured.err
+    assert "wrote 2 pairs" in captured.out
+    # Each image once, left and right, for the model and the point cloud alike,
+    # the retried batch mate s0 included.
+    assert sorted(reads) == sorted(tmp_path / f"in/{s}/im{i}.png" for s in scenes for i in (0, 1))
+    # One pair, or --fail-fast: raised as before.
+    with pytest.raises(ValueError, match="boom"):
+        main([*argv, "--fail-fast", "-o", str(tmp_path / "fast")])
+    one = [str(tmp_path / "in/s1/im0.png"), str(tmp_path / "in/s1/im1.png")]
+    with pytest.raises(ValueError, match="boom"):
+        main([*argv[:3], *one, "-o", str(tmp_path / "one")])
+
+
+def test_unrectified_folder_skips_a_pair_its_calibration_does_not_fit(
+    checkpoint, tmp_path, capsys, monkeypatch
+):
+    """A rig's size check fails inside iter_unrectified, past the reading; the
+    other pairs are rectified, predicted and written, each image decoded once."""
+    import json
+
+    for i, (scene, w) in enumerate([("s0", 31), ("s1", 40), ("s2", 31)]):
+        write_pair(tmp_path / f"in/{scene}_L.png", tmp_path / f"in/{scene}_R.png", w=w, seed=i)
+    k = [[50.0, 0, 15], [0, 50, 11], [0, 0, 1]]
+    rig = {"K1": k, "D1": [0.0] * 5, "K2": k, "D2": [0.0] * 5, "R": np.eye(3).tolist(),
+           "T": [-0.1, 0, 0], "image_size": [31, 23]}  # fmt: skip
+    (tmp_path / "rig.json").write_text(json.dumps(rig))
+    reads = count_reads(monkeypatch)
+    out = tmp_path / "out"
+    argv = ["predict", "--checkpoint", checkpoint, str(tmp_path / "in"), "-o", str(out),
+            "--batch", "2", "--stereo-calib", str(tmp_path / "rig.json")]  # fmt: skip
+    assert main(argv) == 1
+    for scene in ("s0", "s2"):
+        assert np.load(out / f"{scene}_depth.npy").shape == (23, 31)
+        for name in (f"{scene}.ply", f"{scene}_rect.pfm", f"{scene}_rect.ply"):
+            assert (out / name).is_file(), name
+    assert not list(out.glob("s1*"))
+    err = capsys.readouterr().err
+    assert "1 of 3 pairs failed:\n  s1: " in err
+    assert re.search(r"skipped s1: .*the calibration is for 31x23 images, these are 40x23", err)
+    assert len(reads) == 6 and len(set(reads)) == 6

@@ -43,22 +43,87 @@ def test_a_lock_left_by_a_dead_run_is_taken_over_with_a_warning(tmp_path, capsys
     assert (tmp_path / lock_lib.LOCK_NAME).read_text() == ""  # released on exit
 
 
-def test_object_store_workdirs_use_a_heartbeat(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(lock_lib, "_is_remote", lambda workdir: True)
-    path = tmp_path / lock_lib.REMOTE_LOCK_NAME
-    fresh = {
-        "host": "h",
-        "pid": 1,
-        "started": "now",
-        "command": "nbs train",
-        "heartbeat": time.time(),
-    }
-    path.write_text(json.dumps(fresh))
-    with pytest.raises(WorkdirBusy, match="heartbeat 0 s ago"):
-        with workdir_lock(str(tmp_path)):
+def test_a_free_flock_whose_recorded_holder_still_runs_here_is_not_taken(tmp_path):
+    import socket
+
+    alive = subprocess.Popen(["sleep", "60"])
+    try:
+        holder = {"host": socket.gethostname(), "pid": alive.pid, "command": "nbs train x",
+                  "pid_start": lock_lib._pid_start(alive.pid)}  # fmt: skip
+        (tmp_path / lock_lib.LOCK_NAME).write_text(json.dumps(holder))
+        with pytest.raises(WorkdirBusy, match=f"pid {alive.pid}.*still runs on this host"):
+            with workdir_lock(tmp_path):
+                pass
+        # The same pid with another start time is another process: taken over.
+        (tmp_path / lock_lib.LOCK_NAME).write_text(json.dumps({**holder, "pid_start": "1"}))
+        with workdir_lock(tmp_path):
             pass
-    path.write_text(json.dumps({**fresh, "heartbeat": time.time() - 10 * lock_lib.STALE_S}))
-    with workdir_lock(str(tmp_path), command="mine"):
+    finally:
+        alive.kill()
+
+
+def test_leaving_removes_only_the_runs_own_lock(tmp_path):
+    other = json.dumps({"host": "h", "pid": 1, "token": "someone-else"})
+    with workdir_lock(tmp_path):
+        (tmp_path / lock_lib.LOCK_NAME).write_text(other)  # replaced behind our back
+    assert (tmp_path / lock_lib.LOCK_NAME).read_text() == other
+
+
+@pytest.fixture
+def fast_heartbeat(monkeypatch):
+    monkeypatch.setattr(lock_lib, "HEARTBEAT_S", 0.3)
+    monkeypatch.setattr(lock_lib, "STALE_S", 3.0)
+    monkeypatch.setattr(lock_lib, "SETTLE_S", 0.2)
+
+
+def test_object_store_lock_refuses_a_live_run_and_takes_a_stale_one(
+    gcs_bucket, fast_heartbeat, capsys
+):
+    from nbs_jax import storage
+
+    workdir = f"{gcs_bucket}/run"
+    path = storage.run_path(workdir) / lock_lib.REMOTE_LOCK_NAME
+    with workdir_lock(workdir, command="first"):
+        assert json.loads(path.read_text())["command"] == "first"
+        with pytest.raises(WorkdirBusy, match=r"in use by another run .*first, heartbeat \d+ s"):
+            with lock_lib._remote_lock(workdir, "second"):
+                pass
+    assert not path.exists()  # released
+    # A lock whose object the store last wrote long ago (by its own clock) is stale.
+    path.write_text(json.dumps({"host": "h", "pid": 1, "command": "dead", "token": "t"}))
+    time.sleep(lock_lib.STALE_S + 1.5)  # the store's timestamps have 1 s resolution
+    with workdir_lock(workdir, command="mine"):
         assert json.loads(path.read_text())["command"] == "mine"
-    assert "taking over the stale lock" in capsys.readouterr().err
-    assert not path.exists()
+    assert "taking over the stale lock of host h, pid 1" in capsys.readouterr().err
+
+
+def test_object_store_lock_is_lost_loudly_when_heartbeats_fail_or_another_run_takes_it(
+    gcs_bucket, fast_heartbeat, monkeypatch, capsys
+):
+    from nbs_jax import storage
+
+    workdir = f"{gcs_bucket}/run"
+    path = storage.run_path(workdir) / lock_lib.REMOTE_LOCK_NAME
+    with workdir_lock(workdir) as lock:
+        lock.check()
+
+        def unreachable(self, *args, **kwargs):
+            raise OSError("503 Service Unavailable")
+
+        with monkeypatch.context() as patch:
+            patch.setattr(type(path), "write_text", unreachable)
+            deadline = time.time() + 10
+            while lock._lost is None and time.time() < deadline:
+                time.sleep(0.1)
+            with pytest.raises(lock_lib.WorkdirLost, match="no heartbeat could be written") as e:
+                lock.check()
+        assert e.value.exit_code == 75
+    assert "the heartbeat of the lock" in capsys.readouterr().err
+    # Another run's token in the lock: lost too, and leaving keeps their lock.
+    with workdir_lock(workdir) as lock:
+        theirs = json.dumps({"host": "h", "pid": 2, "command": "other", "token": "theirs"})
+        path.write_text(theirs)
+        time.sleep(1.0)
+        with pytest.raises(lock_lib.WorkdirLost, match="another run took it over: host h"):
+            lock.check()
+    assert path.read_text() == theirs

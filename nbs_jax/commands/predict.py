@@ -34,11 +34,17 @@ pixel-aligned with the original left image,
     <name>_points.npy     (H, W, 3) points in the original left camera (NaN = invalid)
     <name>.ply            those points, coloured by the original left image
     rectification_<W>x<H>.json   R1, R2, P1, P2, Q, alpha and the calibration
+
+Each image is decoded once. In a folder, a pair that fails (unreadable,
+rejected or failing in the model, or not written) is reported and skipped, and
+the command exits 1 after writing the rest; one pair, or --fail-fast, stops
+at the error.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from collections import deque
@@ -87,8 +93,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--fail-fast",
         action="store_true",
-        help="stop at the first pair that cannot be read (default: report it, write the rest, "
-        "exit 1 at the end)",
+        help="stop at the first pair that fails (unreadable, or failing in the model or while "
+        "written; default: report it, write the rest, exit 1 at the end)",
     )
     parser.add_argument("--mono", action="store_true", help="zero the right image (monocular)")
     lr = parser.add_argument_group(
@@ -165,7 +171,11 @@ def _calibration(args: argparse.Namespace) -> Callable[[PairFiles], CalibLike]:
     return lambda pair: load_calib(calib)
 
 
-def _write(out: Path, pair: PairFiles, prediction, args: argparse.Namespace) -> None:
+def _write(
+    out: Path, pair: PairFiles, prediction, args: argparse.Namespace, left: np.ndarray | None = None
+) -> None:
+    """The pair's files; `left`, its (H, W, 3) uint8 left image (read if not
+    given), colours the point cloud."""
     from nbs_jax.data import io
     from nbs_jax.inference import geometry
 
@@ -189,9 +199,8 @@ def _write(out: Path, pair: PairFiles, prediction, args: argparse.Namespace) -> 
     h, w = disparity.shape
     calib = {"cx": (w - 1) / 2, "cy": (h - 1) / 2, **prediction.calib}
     q = geometry.q_from_calib(calib)
-    points, colors = geometry.point_cloud(
-        disparity, q, io.read_image(pair.left), valid, max_depth=args.max_depth
-    )
+    left = io.read_image(pair.left) if left is None else left
+    points, colors = geometry.point_cloud(disparity, q, left, valid, max_depth=args.max_depth)
     geometry.write_ply(out / f"{pair.name}.ply", points, colors, binary=not args.ascii_ply)
 
 
@@ -226,9 +235,12 @@ def _stereo_calibration(args: argparse.Namespace):
     return read_stereo_calibration(*args.stereo_calib)
 
 
-def _write_unrectified(out: Path, pair: PairFiles, result, args: argparse.Namespace) -> None:
+def _write_unrectified(
+    out: Path, pair: PairFiles, result, args: argparse.Namespace, left: np.ndarray | None = None
+) -> None:
     """The rectified view's files as <name>_rect*, then depth, points and PLY in
-    the original left camera, and the rectification."""
+    the original left camera (coloured by `left`, read if not given), and the
+    rectification."""
     import json
 
     from nbs_jax.data import io
@@ -237,16 +249,18 @@ def _write_unrectified(out: Path, pair: PairFiles, result, args: argparse.Namesp
     rect = PairFiles(
         f"{pair.name}_rect", out / f"{pair.name}_rect_left.png", out / f"{pair.name}_rect_right.png"
     )
-    for path, image in ((rect.left, result.left_rectified), (rect.right, result.right_rectified)):
-        if image is not None:
-            io.write_image(path, np.round(np.clip(image, 0, 1) * 255).astype(np.uint8))
-    _write(out, rect, result.rectified, args)
+    views = ((rect.left, result.left_rectified), (rect.right, result.right_rectified))
+    views8 = {path: np.round(np.clip(image, 0, 1) * 255).astype(np.uint8)
+              for path, image in views if image is not None}  # fmt: skip
+    for path, image8 in views8.items():
+        io.write_image(path, image8)
+    _write(out, rect, result.rectified, args, views8.get(rect.left))  # PLY coloured as written
     np.save(out / f"{pair.name}_depth.npy", result.depth)
     np.save(out / f"{pair.name}_points.npy", result.points)
     keep = result.valid
     if args.max_depth is not None:
         keep = keep & (result.depth <= args.max_depth)
-    colors = io.read_image(pair.left)[keep]
+    colors = (io.read_image(pair.left) if left is None else left)[keep]
     geometry.write_ply(
         out / f"{pair.name}.ply", result.points[keep], colors, binary=not args.ascii_ply
     )
@@ -281,42 +295,125 @@ def _resolution(text: str | None) -> tuple[int, int] | str | None:
     return INPUT if text.lower() == INPUT else parse_resolution(text)
 
 
-class _Readable:
-    """The pairs whose files read (images, calibration; left and right of one
-    size), in order; the others are reported and skipped (or, with
-    `fail_fast`, raised). `pending` holds the pairs handed out whose
-    predictions have not been collected yet, oldest first."""
+@dataclasses.dataclass
+class _Read:
+    """One pair as read, once: its images (uint8 RGB; no right with --mono) and
+    calibration."""
 
-    def __init__(self, calib_for: Callable, mono: bool, fail_fast: bool):
+    pair: PairFiles
+    left: np.ndarray
+    right: np.ndarray | None
+    calib: dict[str, float] | None
+
+
+def _reason(error: Exception) -> str:
+    """One line: an NbsError's message, else the type's name and the first line
+    of its message (an XLA error's runs to pages)."""
+    if isinstance(error, NbsError):
+        return str(error)
+    lines = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
+
+
+class _Pairs:
+    """Runs the pairs through the predictor, in order, and writes each one.
+
+    Every image is decoded once, here, and goes on as an array. Whatever the
+    predictor itself could only say of an array ("left image #3") is checked
+    here first, against the files: left and right of one size, at least one
+    patch. A pair that fails anywhere (reading, the predictor's checks, the
+    forward pass, writing) is reported and skipped, or with `fail_fast`
+    raised; any `Exception` counts (KeyboardInterrupt and SystemExit stop the
+    run). A failure inside the predictor ends its iterator and loses the
+    batches in flight, so those pairs (`pending`: handed out, not collected)
+    are run again one at a time, their arrays kept, and only the pair that
+    fails alone is skipped; then a fresh iterator takes the rest.
+    """
+
+    def __init__(
+        self,
+        calib_for: Callable,
+        mono: bool,
+        fail_fast: bool,
+        patch_size: int,
+        write: Callable[[PairFiles, object, np.ndarray], None],
+        progress: tqdm,
+    ):
         self.calib_for, self.mono, self.fail_fast = calib_for, mono, fail_fast
+        self.patch_size, self.write_pair, self.progress = patch_size, write, progress
         self.failed: list[tuple[PairFiles, str]] = []
-        self.pending: deque[PairFiles] = deque()
+        self.pending: deque[_Read] = deque()  # oldest first
+        self.written = 0
 
-    def _read(self, pair: PairFiles) -> tuple[np.ndarray, np.ndarray | None, object]:
+    def _read(self, pair: PairFiles) -> _Read:
         from nbs_jax.data import io
+        from nbs_jax.inference.predictor import load_calib
 
         left = io.read_image(pair.left)
         right = None if self.mono else io.read_image(pair.right)
-        if right is not None and right.shape[:2] != left.shape[:2]:
+        h, w = left.shape[:2]
+        if right is not None and right.shape[:2] != (h, w):
             raise InputError(
-                f"{pair.left} is {left.shape[1]}x{left.shape[0]} but {pair.right} is "
-                f"{right.shape[1]}x{right.shape[0]}"
+                f"{pair.left} is {w}x{h} but {pair.right} is {right.shape[1]}x{right.shape[0]}"
             )
-        # The paths go on, so that the predictor's own errors name the files.
-        return pair.left, None if self.mono else pair.right, self.calib_for(pair)
+        p = self.patch_size
+        if h < p or w < p:
+            raise InputError(f"{pair.left}: image {w}x{h} is smaller than one {p}x{p} patch")
+        return _Read(pair, left, right, load_calib(self.calib_for(pair)))
 
-    def __call__(self, pairs: Iterable[PairFiles]) -> Iterator[tuple]:
+    def _fail(self, pair: PairFiles, error: Exception) -> None:
+        """Report a pair and go on; the caller re-raises with `fail_fast`."""
+        reason = _reason(error)
+        self.failed.append((pair, reason))
+        tqdm.write(f"nbs predict: skipped {pair.name}: {reason}", file=sys.stderr)
+        self.progress.update()
+
+    def _readable(self, pairs: Iterable[PairFiles]) -> Iterator[_Read]:
         for pair in pairs:
             try:
-                inputs = self._read(pair)
-            except NbsError as e:
+                item = self._read(pair)
+            except Exception as e:
                 if self.fail_fast:
                     raise
-                self.failed.append((pair, str(e)))
-                tqdm.write(f"nbs predict: skipped {pair.name}: {e}", file=sys.stderr)
+                self._fail(pair, e)
                 continue
-            self.pending.append(pair)
-            yield inputs
+            self.pending.append(item)
+            yield item
+
+    def _write(self, item: _Read, result) -> None:
+        try:
+            self.write_pair(item.pair, result, item.left)
+        except Exception as e:
+            if self.fail_fast:
+                raise
+            self._fail(item.pair, e)
+            return
+        self.written += 1
+        self.progress.update()
+
+    def run(self, pairs: Iterable[PairFiles], predict: Callable[[Iterable[_Read]], Iterator]):
+        """`predict`: `_Read`s -> their results, in order (the predictor's iterator)."""
+        source = self._readable(pairs)  # lives on past the predictor iterators it feeds
+        while True:
+            try:
+                for result in predict(source):
+                    self._write(self.pending.popleft(), result)
+                return
+            except Exception as e:
+                if self.fail_fast or not self.pending:  # not a pair's failure
+                    raise
+                lost = list(self.pending)
+                self.pending.clear()
+                if len(lost) == 1:
+                    self._fail(lost[0].pair, e)
+                    continue
+                for item in lost:
+                    try:
+                        (result,) = predict([item])
+                    except Exception as alone:
+                        self._fail(item.pair, alone)
+                        continue
+                    self._write(item, result)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -353,29 +450,41 @@ def run(args: argparse.Namespace) -> int:
     )
     print(f"nbs predict: native {native}, {predictor.attention} attention", file=sys.stderr)
     start = time.perf_counter()
-    # One pair is a plain error; a folder keeps going past a bad pair.
-    readable = _Readable(calib_for, args.mono, args.fail_fast or len(pairs) == 1)
     if stereo is not None:
         from nbs_jax.inference.rectify import iter_unrectified
 
-        views = ((left, right) for left, right, _ in readable(pairs))
-        results = iter_unrectified(
-            predictor, views, stereo, alpha=args.rectify_alpha, mono=args.mono
-        )
+        def predict(items: Iterable[_Read]) -> Iterator:
+            views = ((item.left, item.right) for item in items)
+            return iter_unrectified(
+                predictor, views, stereo, alpha=args.rectify_alpha, mono=args.mono
+            )
+
         write = _write_unrectified
     else:
-        results = predictor.iter_predictions(readable(pairs), mono=args.mono)
+
+        def predict(items: Iterable[_Read]) -> Iterator:
+            triples = ((item.left, item.right, item.calib) for item in items)
+            return predictor.iter_predictions(triples, mono=args.mono)
+
         write = _write
-    written = 0
-    for prediction in tqdm(results, total=len(pairs), desc="nbs predict", unit="pair"):
-        write(out, readable.pending.popleft(), prediction, args)
-        written += 1
+    # One pair is a plain error; a folder keeps going past a bad pair.
+    with tqdm(total=len(pairs), desc="nbs predict", unit="pair") as progress:
+        folder = _Pairs(
+            calib_for,
+            args.mono,
+            args.fail_fast or len(pairs) == 1,
+            predictor.patch_size,
+            lambda pair, result, left: write(out, pair, result, args, left),
+            progress,
+        )
+        folder.run(pairs, predict)
+    written = folder.written
     seconds = time.perf_counter() - start
     rate = written / seconds
     print(f"wrote {written} pairs to {out} in {seconds:.1f} s ({rate:.2f} pairs/s)")
-    if readable.failed:
-        print(f"nbs predict: {len(readable.failed)} of {len(pairs)} pairs failed:", file=sys.stderr)
-        for pair, reason in readable.failed:
+    if folder.failed:
+        print(f"nbs predict: {len(folder.failed)} of {len(pairs)} pairs failed:", file=sys.stderr)
+        for pair, reason in folder.failed:
             print(f"  {pair.name}: {reason}", file=sys.stderr)
         return 1
     return 0

@@ -19,6 +19,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", required=True, help="config file (configs/*.py) or name")
     parser.add_argument("--workdir", required=True, help="checkpoints, metrics.jsonl, tensorboard/")
     add_overrides(parser, "train.batch_size=64")
+    parser.add_argument(
+        "--start-over",
+        action="store_true",
+        help="start again from step 0 when every checkpoint of the workdir was moved aside as "
+        "corrupt (they are kept); without it such a run stops",
+    )
+    parser.add_argument(
+        "--profile",
+        metavar="START:STOP",
+        default=None,
+        help="write a jax.profiler trace of steps START..STOP to <workdir>/profile "
+        "(sets train.profile)",
+    )
     dist = parser.add_argument_group(
         "multi-process",
         "unset values come from NBS_* environment variables, else JAX's auto-detection",
@@ -58,6 +71,9 @@ def run(args: argparse.Namespace) -> int:
     from nbs_jax.config import load_config
     from nbs_jax.train.loop import train
 
-    config = load_config(args.config, args.overrides)
-    train(config, args.workdir)
+    overrides = list(args.overrides)
+    if args.profile:
+        overrides.append(f"train.profile={args.profile!r}")
+    config = load_config(args.config, overrides)
+    train(config, args.workdir, start_over=args.start_over)
     return 0

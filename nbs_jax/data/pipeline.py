@@ -21,12 +21,15 @@ float32 (b, H, W) (0 where invalid), `valid` bool (b, H, W), at (H, W) =
 `config.resolution`. `to_global_batch` assembles them into global jax Arrays.
 
 The iterator (`TrainIterator`) is a grain `DatasetIterator`: checkpoint it
-with orbax through grain's handler (`save_args` / `restore_args` give the
-`grain.checkpoint.CheckpointSave/Restore` items). Its state records the worker
-count and the pipeline's shape (batch, processes, the mixture's kinds, lengths
-and weights, seed, crop); restoring into a pipeline that differs in any of them
+with orbax (`save_args` / `restore_args`, through nbs_jax.data.state, which
+also resumes on another process count). Its state records the worker count
+and the pipeline's shape (global batch, the mixture's kinds, lengths and
+weights, seed, crop); restoring into a pipeline that differs in any of them
 raises CheckpointError, because grain would otherwise resume silently in a
-different data order. Data paths may change.
+different data order. Data paths and the process count may change.
+
+Each batch's samples are identified by `TrainIterator.last_ids`: one row
+(global stream position, dataset, index in the dataset) per sample.
 
 With `data.skip_bad`, each source is wrapped in `nbs_jax.data.SkipBad`: an
 undecodable sample is replaced by another one (deterministically), logged, and
@@ -52,8 +55,8 @@ from nbs_jax.errors import CheckpointError, ConfigError
 
 log = logging.getLogger(__name__)
 
-STATE_KEY = "nbs_data"  # our part of the iterator state
 _AUGMENT_STREAM = 0xA06  # keeps augmentation draws apart from other uses of data.seed
+STATE_KEY = "nbs_data"  # our part of the iterator state (the rest is grain's)
 BATCH_KEYS = ("left", "right", "disparity", "valid")
 
 
@@ -157,6 +160,7 @@ class _Prepare:
             "disparity": np.where(valid, out["disparity"], 0).astype(np.float32),
             "valid": valid,
             "skipped": np.int32(len(sample.get("meta", {}).get("skipped", ()))),
+            "sample_id": np.array([position, dataset, index], np.int64),
         }
 
 
@@ -192,9 +196,12 @@ class TrainIterator(grain.DatasetIterator):
         super().__init__(parent)
         self.info = info
         self.num_skipped = 0
+        self.last_ids: np.ndarray | None = None  # (b, 3): position, dataset, index
+        self.remapped_from: int | None = None  # process count of a remapped restore
 
     def __next__(self) -> dict[str, np.ndarray]:
         batch = next(self._parent)
+        self.last_ids = batch.pop("sample_id")
         skipped = int(batch.pop("skipped").sum())
         if skipped:
             self.num_skipped += skipped
@@ -212,6 +219,8 @@ class TrainIterator(grain.DatasetIterator):
         if saved is None or "grain" not in state:
             raise CheckpointError("the data iterator state is not from nbs_jax.data.pipeline")
         for key, now in self.info.items():
+            if key in ("process_index", "process_count"):
+                continue  # nbs_jax.data.state remaps a state saved on another count
             then = saved.get(key)
             if _jsonable(then) != _jsonable(now):
                 raise CheckpointError(
@@ -232,14 +241,20 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+# nbs_jax.data.state imports orbax, which grain's workers (they unpickle this
+# module) need not pay for: imported where a checkpoint is made.
 def save_args(iterator: TrainIterator):
-    """The orbax item that saves the iterator state (grain's handler)."""
-    return grain.checkpoint.CheckpointSave(item=iterator)
+    """The orbax item that saves the iterator state."""
+    from nbs_jax.data.state import DataStateSave
+
+    return DataStateSave(item=iterator)
 
 
 def restore_args(iterator: TrainIterator):
     """The orbax item that restores the state into a freshly built iterator."""
-    return grain.checkpoint.CheckpointRestore(item=iterator)
+    from nbs_jax.data.state import DataStateRestore
+
+    return DataStateRestore(item=iterator)
 
 
 # ---------------------------------------------------------------------------

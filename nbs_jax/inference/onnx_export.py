@@ -54,6 +54,7 @@ from nbs_jax.config import ConfigDict, config_to_dict, model_only_config, parse_
 from nbs_jax.errors import ConfigError, InputError
 from nbs_jax.inference.predictor import check_resolution, model_forward
 from nbs_jax.model.pos_embed import fixed_grids, resample_grid
+from nbs_jax.storage import run_path
 
 FORMAT = "nbs-onnx/1"
 DTYPES = {"fp32": jnp.float32, "float32": jnp.float32, "fp16": jnp.float16, "float16": jnp.float16}
@@ -366,7 +367,7 @@ def export_onnx(
 ) -> list[Path]:
     """`to_onnx_model` written to `output` (see `save_onnx`); returns the files written."""
     hw = parse_resolution(resolution) if resolution is not None else tuple(config.resolution)
-    source = {} if checkpoint is None else {"checkpoint": str(Path(checkpoint).resolve())}
+    source = {} if checkpoint is None else {"checkpoint": str(run_path(checkpoint))}
     model = to_onnx_model(
         config, params, resolution=hw, dtype=dtype, batch=batch, opset=opset, metadata=source
     )

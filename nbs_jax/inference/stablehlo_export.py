@@ -33,6 +33,7 @@ from nbs_jax.errors import ConfigError
 from nbs_jax.inference import bundle_runner as bundle
 from nbs_jax.inference.predictor import check_resolution, model_forward
 from nbs_jax.ops.attention import lowering_for
+from nbs_jax.storage import run_path
 
 WEIGHT_MODES = ("embedded", "separate")
 PLATFORMS = ("cpu", "cuda", "rocm", "tpu")
@@ -127,7 +128,7 @@ def write_export(
         "dtype": dtype or config.model.dtype,
         "attention": attention or config.model.attention,
         "platforms": list(exported.platforms),
-        "checkpoint": None if checkpoint is None else str(Path(checkpoint).resolve()),
+        "checkpoint": None if checkpoint is None else str(run_path(checkpoint)),
         "config": config_to_dict(model_only_config(config)),
         "jax_version": jax.__version__,
         "inputs": "left, right: float32 (batch, height, width, 3) RGB in [0, 1]",

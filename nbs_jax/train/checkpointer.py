@@ -29,18 +29,35 @@ Nothing is lost to a bad disk or a bad file:
   half-written temporary directory is removed. A save that would not fit in
   the free space (estimated from the last checkpoint's size) is refused
   before anything is written.
-- a resume takes the newest checkpoint that restores (`restore_newest`): one
-  whose files are unreadable or truncated is moved aside to
+- a resume takes the newest checkpoint that restores (`restore_newest`). Why
+  one does not decides what happens (nbs_jax.checkpoint.restore_failure_cause):
+  only one whose files are missing, truncated or unparseable is moved aside to
   `<step>.corrupt-<time>` (never deleted) with a warning, and the next older
-  one is tried. A checkpoint that reads fine but does not fit this run's
-  model or optimizer is an error, not a corruption: it is left in place.
+  one is tried. Out of memory, no permission, a storage error that
+  `RESTORE_RETRY_DELAYS_S` retries did not clear, or a checkpoint written by
+  other library versions stops the run with one line naming the checkpoint
+  and the cause; nothing is moved. Neither is a checkpoint that reads but
+  does not fit this run's model or optimizer.
+- a workdir whose checkpoints were all moved aside never starts again from
+  step 0 by itself: that takes `start_over=True` (`nbs train --start-over`).
+
+Every process takes the same decisions (the free-space check, the restore
+verdict, a move aside): each reports its own view through the coordination
+service (`distributed.all_gather_text`) and all act on the worst one, so a
+fault that one process sees stops or redirects them all, before any of them
+enters a collective that the others would leave hanging.
+
+The workdir may be on an object store (`gs://`, `s3://`, nbs_jax.storage):
+there is no free space to check, and a move aside copies the objects.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import json
 import logging
+import re
 import shutil
 import sys
 import time
@@ -52,7 +69,19 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.sharding import NamedSharding, PartitionSpec
 
-from nbs_jax.checkpoint import CHECKPOINT_SUBDIR, CorruptCheckpoint, manager, saved_tree
+from nbs_jax import storage
+from nbs_jax.checkpoint import (
+    CHECKPOINT_SUBDIR,
+    RESTORE_CAUSES,
+    CorruptCheckpoint,
+    RestoreFailure,
+    library_versions,
+    manager,
+    read_meta,
+    restore_failure_cause,
+    saved_tree,
+    version_mismatch,
+)
 from nbs_jax.config import ConfigDict, config_to_dict
 from nbs_jax.data.pipeline import restore_args, save_args
 from nbs_jax.errors import CheckpointError, ConfigError, WriteFailure
@@ -61,6 +90,9 @@ from nbs_jax.train import distributed
 from nbs_jax.train.state import TrainState, with_shardings
 
 TRAIN_ITEMS = ("params", "opt_state", "data", "config", "meta")
+# Waits before each retry of a restore that failed with a transient storage error.
+RESTORE_RETRY_DELAYS_S = (2.0, 10.0, 30.0)
+_ASIDE = re.compile(r"^\d+\.corrupt-")
 
 
 def _host_scalar_data(x: jax.Array) -> np.ndarray:
@@ -117,10 +149,6 @@ def _quiet_write_failures() -> None:
             target.addFilter(_QUIET)
 
 
-def _directory_bytes(path: Path) -> int:
-    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
-
-
 def _shapes(tree: Any) -> list[tuple[int, ...]]:
     return sorted(tuple(x.shape) for x in jax.tree.leaves(tree) if hasattr(x, "shape"))
 
@@ -140,7 +168,7 @@ class TrainCheckpointer:
                 f"checkpoint.every and checkpoint.keep must be >= 1, got {c.every}, {c.keep}"
             )
         _quiet_write_failures()
-        self.root = Path(workdir).expanduser().resolve() / CHECKPOINT_SUBDIR
+        self.root = storage.run_path(workdir) / CHECKPOINT_SUBDIR
         self.manager = manager(
             self.root,
             max_to_keep=int(c.keep),
@@ -153,12 +181,17 @@ class TrainCheckpointer:
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
 
+    def _names(self) -> list[str]:
+        return sorted(d.name for d in self.root.iterdir()) if self.root.is_dir() else []
+
     def _complete_steps(self) -> list[int]:
         """Steps whose directory is final (orbax renames a save into place
         only once it is whole)."""
-        if not self.root.is_dir():
-            return []
-        return sorted(int(d.name) for d in self.root.iterdir() if d.is_dir() and d.name.isdigit())
+        return sorted(int(n) for n in self._names() if n.isdigit())
+
+    def moved_aside(self) -> list[str]:
+        """Names of the checkpoints moved aside as corrupt (by any run)."""
+        return [n for n in self._names() if _ASIDE.match(n)]
 
     def _write_failure(self, step: int, error: BaseException, reason: str) -> WriteFailure:
         """The one-line error of a failed save of `step`, its temporary files removed."""
@@ -166,7 +199,7 @@ class TrainCheckpointer:
         with contextlib.suppress(Exception):  # its writer threads stop before the cleanup
             self.manager.wait_until_finished()
         for tmp in self.root.glob(f"{step}.orbax-checkpoint-tmp*"):
-            shutil.rmtree(tmp, ignore_errors=True)
+            storage.rmtree(tmp)
         done = [s for s in self._complete_steps() if s != step]
         safe = (
             f"the last complete checkpoint is {done[-1]} ({self.root / str(done[-1])})"
@@ -179,23 +212,33 @@ class TrainCheckpointer:
         )
 
     def _check_free_space(self, step: int) -> None:
-        """Refuses a save that the free space cannot hold, before writing anything."""
+        """Refuses a save that the free space cannot hold, before writing
+        anything, on every process if any one of them is short."""
         done = self._complete_steps()
-        if not done or jax.process_index() != 0:
+        short = None
+        if done and not storage.is_remote(self.root):
+            need = storage.directory_bytes(self.root / str(done[-1]))
+            free = shutil.disk_usage(self.root).free
+            if need > free:
+                short = (
+                    f"no space left on device ({free / 2**20:.1f} MiB free, the last checkpoint "
+                    f"took {need / 2**20:.1f} MiB)"
+                )
+        views = distributed.all_gather_text(f"free-space-{step}", json.dumps(short))
+        reasons = [(i, json.loads(v)) for i, v in enumerate(views)]
+        reasons = [(i, r) for i, r in reasons if r]
+        if not reasons:
             return
-        need = _directory_bytes(self.root / str(done[-1]))
-        free = shutil.disk_usage(self.root).free
-        if need > free:
-            # An earlier asynchronous save that never completed ran out first.
-            unfinished = self._pending is not None and any(
-                self.root.glob(f"{self._pending}.orbax-checkpoint-tmp*")
-            )
-            raise self._write_failure(
-                self._pending if unfinished else step,
-                OSError(errno.ENOSPC, "no space"),
-                f"no space left on device ({free / 2**20:.1f} MiB free, the last checkpoint "
-                f"took {need / 2**20:.1f} MiB)",
-            )
+        index, reason = reasons[0]
+        if len(views) > 1:
+            reason = f"{reason} on process {index}"
+        # An earlier asynchronous save that never completed ran out first.
+        unfinished = self._pending is not None and any(
+            self.root.glob(f"{self._pending}.orbax-checkpoint-tmp*")
+        )
+        raise self._write_failure(
+            self._pending if unfinished else step, OSError(errno.ENOSPC, "no space"), reason
+        )
 
     def save(
         self,
@@ -211,6 +254,7 @@ class TrainCheckpointer:
             "step": step,
             "time": time.time(),
             "process_count": jax.process_count(),
+            "versions": library_versions(),
         }
         if self._pending is not None and not self.manager.is_saving_in_progress():
             try:  # an asynchronous save that failed since: name it, not this one
@@ -251,48 +295,131 @@ class TrainCheckpointer:
         )
 
     def restore_newest(
-        self, abstract: TrainState, shardings: TrainState, data_iterator: Any
-    ) -> tuple[int, TrainState, dict[str, Any]] | None:
-        """(step, state, meta) of the newest checkpoint that restores, moving
-        corrupt newer ones aside (see the module doc); None without checkpoints."""
-        moved = []
-        for step in sorted(self.manager.all_steps(), reverse=True):
-            try:
-                state, meta = self.restore(step, abstract, shardings, data_iterator)
-            except CorruptCheckpoint as e:
-                moved.append(self._move_aside(step, e))
-                continue
-            return step, state, meta
-        if moved:
-            raise CheckpointError(
-                f"no checkpoint under {self.root} restores; moved aside (kept): " + "; ".join(moved)
-            )
-        return None
-
-    def _move_aside(self, step: int, error: CheckpointError) -> str:
-        directory = self.root / str(step)
-        aside = self.root / f"{step}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}"
-        if jax.process_index() == 0:
-            directory.rename(aside)
-        distributed.barrier(f"checkpoint-{step}-moved-aside")
-        self.manager.reload()
-        line = f"{directory} -> {aside.name}: {error}"
-        print(
-            f"warning: checkpoint {step} does not restore, moved aside to {aside} ({error}); "
-            "trying the previous one",
-            file=sys.stderr,
-        )
-        return line
-
-    def restore(
         self,
-        step: int,
         abstract: TrainState,
         shardings: TrainState,
         data_iterator: Any,
-    ) -> tuple[TrainState, dict[str, Any]]:
-        """The state saved at `step`, laid out by `shardings`; restores the data
-        iterator in place. Returns (state, meta)."""
+        *,
+        start_over: bool = False,
+    ) -> tuple[int, TrainState, dict[str, Any]] | None:
+        """(step, state, meta) of the newest checkpoint that restores, moving
+        corrupt newer ones aside (see the module doc). None without
+        checkpoints; with only moved-aside ones, an error unless `start_over`."""
+        moved = []
+        for step in sorted(self.manager.all_steps(), reverse=True):
+            for attempt, delay in enumerate((*RESTORE_RETRY_DELAYS_S, None)):
+                kind, message, restored = self._restore_agreed(
+                    step, abstract, shardings, data_iterator
+                )
+                if kind != "transient" or delay is None:
+                    break
+                print(
+                    f"warning: checkpoint {step}: {message}; retrying in {delay:g} s "
+                    f"(try {attempt + 2} of {len(RESTORE_RETRY_DELAYS_S) + 1})",
+                    file=sys.stderr,
+                )
+                time.sleep(delay)
+            if kind == "ok":
+                return step, *restored
+            if kind == "corrupt":
+                moved.append(self._move_aside(step, message))
+                continue
+            directory = self.root / str(step)
+            if kind == "mismatch":
+                raise CheckpointError(message)
+            raise RestoreFailure(
+                f"checkpoint {directory} was not restored, and nothing was moved: {message}",
+                kind,
+            )
+        if moved:
+            raise CheckpointError(
+                f"no checkpoint under {self.root} restores; moved aside (kept): "
+                + "; ".join(moved)
+                + ". Rerun with --start-over to start again from step 0"
+            )
+        aside = self.moved_aside()
+        if aside and not start_over:
+            raise CheckpointError(
+                f"{self.root} holds no checkpoint that restores, only ones moved aside as "
+                f"corrupt ({', '.join(aside)}), so this run would start again from step 0; "
+                "rerun with --start-over to do that (they are kept), or use another --workdir"
+            )
+        return None
+
+    def _restore_agreed(self, step, abstract, shardings, data_iterator):
+        """(kind, message, (state, meta) or None): this process's attempt at
+        `step`, then the worst verdict over all processes. Kinds: ok, corrupt,
+        transient, mismatch, or a cause of RESTORE_CAUSES. Checked in two
+        rounds, so that no process enters orbax's collective restore when
+        another already knows it cannot."""
+        directory = self.root / str(step)
+        restored = None
+        try:
+            target, layouts = self._check(step, abstract, shardings)
+            verdict = ("ok", "")
+        except Exception as e:
+            verdict = self._verdict(directory, e)
+        verdict = self._agree(f"restore-check-{step}", verdict)
+        if verdict[0] == "ok":
+            try:
+                restored = self._read(step, target, layouts, shardings, data_iterator)
+            except Exception as e:
+                verdict = self._verdict(directory, e)
+            verdict = self._agree(f"restore-read-{step}", verdict)
+        return *verdict, (restored if verdict[0] == "ok" else None)
+
+    @staticmethod
+    def _verdict(directory, error: BaseException) -> tuple[str, str]:
+        first = str(error).strip().splitlines()[0] if str(error).strip() else ""
+        text = f"{type(error).__name__}: {first}" if first else type(error).__name__
+        chain = [error, error.__cause__ or error.__context__]
+        if isinstance(error, CheckpointError) and not isinstance(error, CorruptCheckpoint):
+            return "mismatch", str(error)
+        if any(isinstance(e, CheckpointError) and not isinstance(e, CorruptCheckpoint)
+               for e in chain[1:] if e is not None):  # fmt: skip
+            return "mismatch", str(chain[1])
+        cause = restore_failure_cause(error)
+        if cause in ("corrupt", "unknown"):
+            # Damage and an unknown error look alike when other library
+            # versions wrote the files: never move those aside.
+            mismatch = version_mismatch((read_meta(directory) or {}).get("versions"))
+            if mismatch:
+                return "version", f"{RESTORE_CAUSES['version']} ({mismatch}): {text}"
+        if cause == "corrupt":
+            return "corrupt", text
+        return cause, f"{RESTORE_CAUSES[cause]} ({text})"
+
+    @staticmethod
+    def _agree(name: str, verdict: tuple[str, str]) -> tuple[str, str]:
+        """The verdict that every process acts on: the gravest one reported
+        (stop > retry > move aside > restored), naming the process that saw it."""
+        views = distributed.all_gather_text(name, json.dumps(verdict))
+        views = [tuple(json.loads(v)) for v in views]
+        rank = {"ok": 0, "corrupt": 1, "transient": 2}
+        index = max(range(len(views)), key=lambda i: (rank.get(views[i][0], 3), -i))
+        kind, message = views[index]
+        if len(views) > 1 and kind != "ok":
+            message = f"{message} (seen by process {index})"
+        return kind, message
+
+    def _move_aside(self, step: int, reason: str) -> str:
+        directory = self.root / str(step)
+        aside = self.root / f"{step}.corrupt-{time.strftime('%Y%m%d-%H%M%S')}"
+        if jax.process_index() == 0:
+            storage.move(directory, aside)
+        distributed.barrier(f"checkpoint-{step}-moved-aside")
+        self.manager.reload()
+        print(
+            f"warning: checkpoint {step} does not restore, moved aside to {aside} ({reason}); "
+            "trying the previous one",
+            file=sys.stderr,
+        )
+        return f"{directory} -> {aside.name}: {reason}"
+
+    def _check(self, step: int, abstract: TrainState, shardings: TrainState):
+        """What can be checked of `step` without orbax's collective restore:
+        its items, its metadata, and that it fits this run. Returns the
+        restore target and the (saved, run) layer layouts."""
         directory = self.root / str(step)
         present = {p.name for p in directory.iterdir()} if directory.is_dir() else set()
         absent = [item for item in TRAIN_ITEMS if item not in present]
@@ -301,11 +428,13 @@ class TrainCheckpointer:
                 f"{directory} is not a training checkpoint (no {', '.join(absent)}); to start a "
                 "new run from its parameters use init_from.checkpoint with a fresh workdir"
             )
+        if read_meta(directory) is None:
+            raise CorruptCheckpoint(f"the meta item of {directory} does not read")
         try:
             saved_params = saved_tree(directory / "params")
             saved_opt = saved_tree(directory / "opt_state")
         except CheckpointError as e:  # unreadable metadata: the files are damaged
-            raise CorruptCheckpoint(str(e)) from e
+            raise CorruptCheckpoint(str(e)) from e.__cause__
         # A checkpoint of the other layer layout (model.scan_layers) restores in
         # its own layout, sharded as the current one would be, then converts.
         saved_layout = layout_of(saved_params)
@@ -326,24 +455,21 @@ class TrainCheckpointer:
                 "optimizer-state shapes differ); was it written with another config? Use "
                 "another --workdir, or init_from.checkpoint for its parameters"
             )
-        try:
-            restored = self.manager.restore(
-                step,
-                args=ocp.args.Composite(
-                    params=ocp.args.StandardRestore(target.params),
-                    opt_state=ocp.args.StandardRestore(target.opt_state),
-                    data=restore_args(data_iterator),
-                    meta=ocp.args.JsonRestore(),
-                ),
-            )
-        except CheckpointError:
-            raise
-        except Exception as e:  # orbax raises many types for a missing or corrupt item
-            raise CorruptCheckpoint(
-                f"cannot restore the training state from {directory}: {e}"
-            ) from e
+        return target, (saved_layout, run_layout)
+
+    def _read(self, step, target, layouts, shardings, data_iterator):
+        restored = self.manager.restore(
+            step,
+            args=ocp.args.Composite(
+                params=ocp.args.StandardRestore(target.params),
+                opt_state=ocp.args.StandardRestore(target.opt_state),
+                data=restore_args(data_iterator),
+                meta=ocp.args.JsonRestore(),
+            ),
+        )
         meta = dict(restored["meta"])
         params, opt_state = restored["params"], restored["opt_state"]
+        saved_layout, run_layout = layouts
         if saved_layout != run_layout:
             # Not donated: stacked and unstacked leaves differ in shape, so XLA
             # could not reuse the buffers (it warns); both copies exist briefly.
@@ -360,6 +486,26 @@ class TrainCheckpointer:
             opt_state=opt_state,
         )
         return state, meta
+
+    def restore(
+        self,
+        step: int,
+        abstract: TrainState,
+        shardings: TrainState,
+        data_iterator: Any,
+    ) -> tuple[TrainState, dict[str, Any]]:
+        """The state saved at `step`, laid out by `shardings`; restores the data
+        iterator in place. Returns (state, meta). Raises CorruptCheckpoint,
+        RestoreFailure or CheckpointError (see `restore_newest`)."""
+        kind, message, restored = self._restore_agreed(step, abstract, shardings, data_iterator)
+        if kind == "ok":
+            return restored
+        if kind == "corrupt":
+            raise CorruptCheckpoint(f"cannot restore the training state from "
+                                    f"{self.root / str(step)}: {message}")  # fmt: skip
+        if kind == "mismatch":
+            raise CheckpointError(message)
+        raise RestoreFailure(message, kind)
 
     def wait(self) -> None:
         try:

@@ -132,6 +132,24 @@ def barrier(name: str, timeout_s: float = BARRIER_TIMEOUT_S) -> None:
     client.wait_at_barrier(f"nbs:{name}:{next(_barrier_ids)}", int(timeout_s * 1000))
 
 
+def all_gather_text(name: str, value: str, timeout_s: float = BARRIER_TIMEOUT_S) -> list[str]:
+    """Every process's `value`, in process order; `[value]` in a one-process run.
+
+    Through the coordination service's key-value store, like `barrier`: it
+    needs no collective, so processes can agree on a decision (a restore
+    verdict, a free-space check) before any of them enters a collective that
+    the others would leave hanging."""
+    client = jax_distributed.global_state.client
+    if jax.process_count() == 1 or client is None:
+        return [value]
+    key = f"nbs:{name}:{next(_barrier_ids)}"
+    client.key_value_set(f"{key}/{jax.process_index()}", value)
+    return [
+        client.blocking_key_value_get(f"{key}/{i}", int(timeout_s * 1000))
+        for i in range(jax.process_count())
+    ]
+
+
 def in_step(jitted: Any) -> Callable[..., Any]:
     """`jitted`, except that in a multi-process run every new argument signature
     is compiled ahead of time and first run only once all processes have

@@ -9,15 +9,29 @@ from its latest step, with the parameters, optimizer state, data iterator
 position and rng of that step (init_from is then ignored). The result equals
 an uninterrupted run.
 
-Metrics stay on the devices between records (no per-step host sync); at each
-record, and before every checkpoint, the losses since the last check are read
-and a non-finite one stops the run with the first bad step named. Nothing
-after a bad step is ever saved, so the checkpoints left are good ones.
+Metrics stay on the devices between records; at each record, and before
+every checkpoint, the losses since the last check are read and a non-finite
+one stops the run with the first bad step named. Nothing after a bad step is
+ever saved, so the checkpoints left are good ones.
+
+The workdir may be on an object store (`gs://bucket/run`, nbs_jax.storage):
+checkpoints, config.json, the metrics log, TensorBoard events and the lock
+all go there. The run may resume on another mesh or process count (the
+checkpointer reshards, nbs_jax.data.state remaps the data order).
+
+What a pod user watches (nbs_jax.train.goodput): goodput and badput by cause
+in every record and a summary line at the end; steps slower than
+`train.straggler_factor` x the median, logged with their step and time; and
+`train.profile="START:STOP"`, a jax.profiler trace of those steps in
+`<workdir>/profile` (xprof, or TensorBoard's profile plugin).
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
+import shutil
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -26,12 +40,14 @@ from typing import Any
 import jax
 import numpy as np
 
+from nbs_jax import storage
 from nbs_jax.config import ConfigDict, save_config
 from nbs_jax.data.pipeline import build_train_iterator, to_global_batch
 from nbs_jax.errors import NbsError
 from nbs_jax.eval.periodic import Evaluator
 from nbs_jax.model import abstract_params, build_model
 from nbs_jax.optim import build_optimizer
+from nbs_jax.train import goodput as goodput_lib
 from nbs_jax.train import init_from as init_from_lib
 from nbs_jax.train import mesh as mesh_lib
 from nbs_jax.train import partitioning
@@ -39,7 +55,7 @@ from nbs_jax.train.checkpointer import TrainCheckpointer
 from nbs_jax.train.preemption import PreemptionWatcher
 from nbs_jax.train.state import TrainState, create_train_state, state_shardings
 from nbs_jax.train.step import make_train_step
-from nbs_jax.train.workdir_lock import workdir_lock
+from nbs_jax.train.workdir_lock import WorkdirLock, workdir_lock
 from nbs_jax.train.writers import MetricWriter
 
 
@@ -119,22 +135,95 @@ def train(
     config: ConfigDict,
     workdir: str | Path,
     on_step_time: Callable[[float], None] | None = None,
+    *,
+    start_over: bool = False,
 ) -> TrainState:
     """Trains to `train.steps` in `workdir` (resuming from its newest checkpoint
     that restores); returns the final state. A SIGTERM or Ctrl-C saves the
     current step and returns early. The workdir is locked for the run
-    (nbs_jax.train.workdir_lock): a second run on it stops at once.
-    `on_step_time(seconds)` is called once, with the mean time of the
-    PROBE_STEPS steps after the first (compiling) one."""
-    workdir = Path(workdir).expanduser().resolve()
-    with workdir_lock(workdir, primary=jax.process_index() == 0):
-        return _train(config, workdir, on_step_time)
+    (nbs_jax.train.workdir_lock): a second run on it stops at once. A workdir
+    whose checkpoints were all moved aside as corrupt starts again from step 0
+    only with `start_over`. `on_step_time(seconds)` is called once, with the
+    mean time of the PROBE_STEPS steps after the first (compiling) one."""
+    goodput = goodput_lib.Goodput()
+    workdir = storage.run_path(workdir)
+    with workdir_lock(workdir, primary=jax.process_index() == 0) as lock:
+        return _train(config, workdir, on_step_time, start_over, lock, goodput)
+
+
+class _SampleLog:
+    """`<workdir>/sample_ids/process_<i>-of-<n>.jsonl` (`train.log_sample_ids`):
+    per step, this process's samples as (global position, dataset, index)."""
+
+    def __init__(self, workdir, enabled: bool):
+        self._file = None
+        if not enabled:
+            return
+        name = f"process_{jax.process_index()}-of-{jax.process_count()}.jsonl"
+        path = workdir / "sample_ids" / name
+        if storage.is_remote(path):
+            self._file = storage.ObjectLog(path)
+        else:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(path, "a")  # noqa: SIM115
+
+    def write(self, step: int, ids: np.ndarray | None) -> None:
+        if self._file is not None and ids is not None:
+            self._file.write(json.dumps({"step": step, "ids": np.asarray(ids).tolist()}) + "\n")
+
+    def flush(self) -> None:
+        if isinstance(self._file, storage.ObjectLog):
+            self._file.flush(force=True)
+        elif self._file is not None:
+            self._file.flush()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+
+
+class _Profile:
+    """A jax.profiler trace from before step `start` to after step `stop`,
+    written to `<workdir>/profile` (through a local folder on an object store)."""
+
+    def __init__(self, workdir, steps: tuple[int, int] | None, echo: Callable[[str], None]):
+        self.workdir, self.steps, self.echo = workdir, steps, echo
+        self._local: str | None = None
+
+    def before(self, step: int) -> None:
+        if self.steps is None or step != self.steps[0]:
+            return
+        remote = storage.is_remote(self.workdir)
+        self._local = tempfile.mkdtemp(prefix="nbs-profile-") if remote else None
+        target = self._local or str(self.workdir / "profile")
+        jax.profiler.start_trace(target)
+
+    def after(self, step: int, handle: Any) -> None:
+        if self.steps is None or step != self.steps[1]:
+            return
+        jax.block_until_ready(handle)
+        jax.profiler.stop_trace()
+        target = self.workdir / "profile"
+        if self._local is not None:
+            for path in Path(self._local).rglob("*"):
+                if path.is_file():
+                    dest = target / str(path.relative_to(self._local))
+                    dest.write_bytes(path.read_bytes())
+            shutil.rmtree(self._local, ignore_errors=True)
+        self.echo(f"profile of steps {self.steps[0]}-{self.steps[1]}: {target}")
 
 
 def _train(
-    config: ConfigDict, workdir: Path, on_step_time: Callable[[float], None] | None
+    config: ConfigDict,
+    workdir,
+    on_step_time: Callable[[float], None] | None,
+    start_over: bool,
+    lock: WorkdirLock,
+    goodput: goodput_lib.Goodput,
 ) -> TrainState:
     primary = jax.process_index() == 0
+    profile_steps = goodput_lib.parse_profile(config.train.profile)
+    init_started = time.perf_counter()
     mesh = mesh_lib.make_mesh(config.mesh)
     rules = partitioning.logical_rules(config.mesh, mesh)
     model = build_model(config)
@@ -150,11 +239,19 @@ def _train(
     checkpoints = TrainCheckpointer(workdir, config)
     notes = [mesh_lib.describe(mesh), f"rules {rules}"]
     meta: dict[str, Any] = {"mesh": dict(mesh.shape)}
-    restored = checkpoints.restore_newest(abstract, shardings, data)
+    with goodput.timed("restore"):
+        restored = checkpoints.restore_newest(abstract, shardings, data, start_over=start_over)
+    record = goodput_lib.JobRecord(workdir, enabled=primary)
     if restored is not None:
         start, state, saved_meta = restored
         notes.append(f"resumed from {checkpoints.root / str(start)}")
+        if data.remapped_from is not None:
+            notes.append(
+                f"data order remapped from {data.remapped_from} to {jax.process_count()} "
+                "process(es), same global batch"
+            )
         meta["init_from"] = saved_meta.get("init_from")
+        goodput.add("preemption", record.lost_to_disruption(start))
     else:
         start = 0
         source = init_from_lib.load(config, abstract.params, shardings.params)
@@ -167,7 +264,8 @@ def _train(
         else:
             state = create_train_state(model, config, tx, shardings)
         if primary:
-            workdir.mkdir(parents=True, exist_ok=True)
+            if not storage.is_remote(workdir):
+                workdir.mkdir(parents=True, exist_ok=True)
             save_config(config, workdir / "config.json")
 
     total = int(config.train.steps)
@@ -187,6 +285,11 @@ def _train(
     )
     batch_sharding = partitioning.batch_sharding(mesh, rules)
     log_every = max(int(config.train.log_every), 1)
+    samples = _SampleLog(workdir, bool(config.train.log_sample_ids))
+    profile = _Profile(workdir, profile_steps, writer.print)
+    factor = float(config.train.straggler_factor)
+    stragglers = goodput_lib.StragglerWatch(factor) if factor > 0 else None
+    goodput.add("init", time.perf_counter() - init_started - goodput.badput["restore"])
 
     pending: list[tuple[int, dict[str, jax.Array]]] = []  # device metrics not yet read
     history: list[tuple[int, dict[str, float]]] = []  # read, not yet written
@@ -202,32 +305,57 @@ def _train(
         pending = []
         _check_finite(history, checkpoints.last_saved)
 
+    def goodput_record() -> dict[str, float]:
+        segment = goodput.figures()
+        job = record.update(goodput)
+        return {**goodput_lib.metrics(segment, ""), **goodput_lib.metrics(job, "job/")}
+
     def save(step: int) -> None:
         drain()  # never save a state that follows a non-finite step
-        with throughput.paused():
+        with throughput.paused(), goodput.timed("checkpoint"):
             checkpoints.save(state, data, config, meta)
+            writer.flush()
+            samples.flush()
         writer.print(f"checkpoint {checkpoints.root / str(step)}")
 
     step = start
     with contextlib.ExitStack() as cleanup:
         cleanup.callback(writer.close)
+        cleanup.callback(samples.close)
         cleanup.callback(checkpoints.close)  # waits for the last async save
         preemption = cleanup.enter_context(PreemptionWatcher())
         while step < total:
+            lock.check()
             t0 = time.perf_counter()
             local = next(data)
             data_wait = time.perf_counter() - t0
+            goodput.add("data", data_wait)
+            profile.before(step + 1)
             state, metrics = train_step(state, to_global_batch(local, mesh, batch_sharding))
             step += 1
+            samples.write(step, data.last_ids)
             pending.append((step, metrics))
             writer.advance()
+            if stragglers is not None and (slow := stragglers.dispatched(step, metrics)):
+                slow_step, seconds, median = slow
+                writer.print(
+                    f"straggler: step {slow_step} took {seconds:.3f} s, "
+                    f"{seconds / median:.1f} x the median step ({median:.3f} s)"
+                )
+                writer.write(slow_step, {"straggler_step_s": seconds, "median_step_s": median})
+            profile.after(step, metrics)
             if throughput.start is None:  # the first step compiles: time from its end
                 jax.block_until_ready(metrics)
-                writer.print(f"first step (compilation included): {time.perf_counter() - t0:.1f} s")
+                compiled = time.perf_counter() - t0
+                goodput.add("compile", compiled - data_wait)
+                writer.print(f"first step (compilation included): {compiled:.1f} s")
                 throughput.begin()
+                if stragglers is not None:
+                    stragglers.reset()
                 probe = (step, time.perf_counter())
             else:
                 throughput.step_done(data_wait)
+                goodput.step(step, time.perf_counter() - t0 - data_wait)
             if on_step_time is not None and step == probe[0] + PROBE_STEPS:
                 jax.block_until_ready(metrics)
                 on_step_time((time.perf_counter() - probe[1]) / PROBE_STEPS)
@@ -235,14 +363,16 @@ def _train(
 
             if step % log_every == 0 or step == total:
                 drain()
-                record = _mean_record(history)
+                record_ = _mean_record(history)
                 history.clear()
                 jax.block_until_ready(state.step)
-                writer.write(step, {**record, **throughput.record()})
+                writer.write(step, {**record_, **throughput.record(), **goodput_record()})
 
             if evaluator is not None and (step % config.eval.every == 0 or step == total):
-                with throughput.paused():
+                with throughput.paused(), goodput.timed("eval"):
                     writer.write(step, evaluator(state.params))
+                if stragglers is not None:
+                    stragglers.reset()
 
             if preemption.reached(step):
                 save(step)
@@ -250,4 +380,8 @@ def _train(
                 break
             if step % config.checkpoint.every == 0 or step == total:
                 save(step)
+                if stragglers is not None:
+                    stragglers.reset()
+        segment = goodput.figures()
+        writer.print(goodput_lib.summary_line(segment, record.update(goodput)))
     return state

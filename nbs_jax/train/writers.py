@@ -1,6 +1,10 @@
 """Where training metrics go: stdout (a tqdm bar and one line per record),
 `<workdir>/metrics.jsonl` and TensorBoard event files (`<workdir>/tensorboard`).
 
+On an object store (`gs://`, `s3://`) both are `storage.ObjectLog`s: the
+object is rewritten at most every few seconds, at every checkpoint
+(`flush`), and at the end.
+
 Only process 0 writes. A resumed run appends to the same files; records of
 steps after the restored checkpoint may then appear twice, the later one
 being the run that continued.
@@ -16,6 +20,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from nbs_jax import storage
 from nbs_jax.errors import WriteFailure
 
 # Shown on the stdout line, in this order, when present.
@@ -56,12 +61,17 @@ class MetricWriter:
         self._bar = None
         if not enabled:
             return
-        workdir = Path(workdir)
-        workdir.mkdir(parents=True, exist_ok=True)
-        self._jsonl = open(workdir / "metrics.jsonl", "a", buffering=1)  # noqa: SIM115
+        workdir = storage.run_path(workdir)
+        self.directory = workdir
+        if storage.is_remote(workdir):
+            self._jsonl = storage.ObjectLog(workdir / "metrics.jsonl")
+        else:
+            workdir.mkdir(parents=True, exist_ok=True)
+            self._jsonl = open(workdir / "metrics.jsonl", "a", buffering=1)  # noqa: SIM115
         if tensorboard:
             from tensorboardX import SummaryWriter  # heavy import; only when used
 
+            storage.register_tensorboard_stores()
             self._tb = SummaryWriter(str(workdir / "tensorboard"))
         if progress_bar:
             self._bar = tqdm(
@@ -84,15 +94,16 @@ class MetricWriter:
         }
         try:
             self._jsonl.write(json.dumps(record) + "\n")
+            self._jsonl.flush()
             if self._tb is not None:
                 for key, value in clean.items():
                     self._tb.add_scalar(key, value, step)
                 self._tb.flush()
-        except OSError as e:
+        except (OSError, storage.StoreError) as e:
             raise WriteFailure(
-                f"{e.strerror or e} while writing the metrics of step {step} to "
-                f"{Path(self._jsonl.name).parent}; the checkpoints are not affected: free space "
-                "and rerun the same command to resume"
+                f"{getattr(e, 'strerror', None) or e} while writing the metrics of step {step} "
+                f"to {self.directory}; the checkpoints are not affected: free space and rerun "
+                "the same command to resume"
             ) from e
         shown = [k for k in _LINE_KEYS if k in clean] + [
             k for k in ("samples_per_s", "step_time_s") if k in clean
@@ -106,6 +117,14 @@ class MetricWriter:
             if "samples_per_s" in clean:
                 postfix["samples/s"] = f"{clean['samples_per_s']:.1f}"
             self._bar.set_postfix(postfix, refresh=False)
+
+    def flush(self) -> None:
+        """Writes everything so far (on an object store, now rather than later)."""
+        if self._jsonl is not None:
+            flush = self._jsonl.flush
+            flush(force=True) if isinstance(self._jsonl, storage.ObjectLog) else flush()
+        if self._tb is not None:
+            self._tb.flush()
 
     def advance(self, steps: int = 1) -> None:
         if self._bar is not None:
@@ -132,7 +151,7 @@ class MetricWriter:
 def read_jsonl(path: str | Path) -> list[dict]:
     """Records of a metrics.jsonl; for steps logged twice (a resumed run), the last."""
     by_key: dict[tuple[int, bool], dict] = {}
-    for line in Path(path).read_text().splitlines():
+    for line in storage.run_path(path).read_text().splitlines():
         if line.strip():
             record = json.loads(line)
             is_eval = any(k.startswith("eval/") for k in record)
