@@ -30,6 +30,7 @@ from __future__ import annotations
 import errno
 import json
 import logging
+import re
 import sys
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -76,11 +77,25 @@ RESTORE_CAUSES = {
 _MEMORY = ("out of memory", "resource_exhausted: out of memory", "oom when allocating",
            "failed to allocate", "cannot allocate memory")  # fmt: skip
 _PERMISSION = ("permission denied", "permission_denied", "access denied", "forbidden",
-               "unauthenticated", "401 ", "403 ", "insufficient permission")  # fmt: skip
+               "unauthenticated", "unauthorized", "invalid credentials",
+               "insufficient permission")  # fmt: skip
 _TRANSIENT = ("unavailable", "deadline_exceeded", "deadline exceeded", "timed out", "timeout",
               "connection reset", "connection refused", "connection aborted", "temporarily",
-              "try again", "503 ", "502 ", "500 ", "429 ", "too many requests",
-              "resource_exhausted")  # fmt: skip
+              "try again", "too many requests", "bad gateway", "resource_exhausted")  # fmt: skip
+_PERMISSION_STATUSES = {401, 403}
+_TRANSIENT_STATUSES = {408, 429, 500, 502, 503, 504}
+# An HTTP status, where the text shows it to be one: "HTTP response code: 503"
+# (tensorstore), "HTTP Error 403", "403 GET https://..." or "500 Internal
+# Server Error" opening a message (google-cloud-storage, requests), "(503)"
+# (botocore), ", 401" closing one (gcsfs). A number alone may be a step or a
+# size: "checkpoints/500" is no status.
+_HTTP_STATUS = re.compile(
+    r"\bhttp\b\D{0,24}?\b(\d{3})\b|^\w+: (\d{3}) (?:get|put|post|head|delete|[a-z ]*error)\b"
+    r"|\((\d{3})\)|, (\d{3})$"
+)
+# Paths and URLs are left out of what is matched: a workdir or a step named
+# like a cause ("/runs/timeout-sweep", "/w/checkpoints/403") says nothing.
+_PATH = re.compile(r"""(?:\b[a-z][a-z0-9+.-]*://|/)[^\s'"]*""")
 _DAMAGE = ("data_loss", "not_found", "not found", "no such file", "does not exist", "corrupt",
            "truncat", "unexpected end", "end of file", "eof", "failed to decode", "error decoding",
            "decode", "parse", "expecting value", "unterminated", "invalid", "incomplete checkpoint",
@@ -102,7 +117,8 @@ def restore_failure_cause(error: BaseException) -> str:
     precedence, memory first: what is not positively damage is never called
     damage, so a good checkpoint is never moved aside."""
     chain = list(_chain(error))
-    texts = [f"{type(e).__name__}: {e}".lower() for e in chain]
+    texts = [_PATH.sub("<path>", f"{type(e).__name__}: {e}".lower()) for e in chain]
+    statuses = {int(s) for t in texts for found in _HTTP_STATUS.findall(t) for s in found if s}
 
     def has(needles) -> bool:
         return any(n in t for t in texts for n in needles)
@@ -111,11 +127,13 @@ def restore_failure_cause(error: BaseException) -> str:
         return "memory"
     if any(isinstance(e, PermissionError) for e in chain) or has(_PERMISSION):
         return "permission"
+    if statuses & _PERMISSION_STATUSES:
+        return "permission"
     if any(isinstance(e, ConnectionError | TimeoutError) for e in chain) or any(
         isinstance(e, OSError) and e.errno in _TRANSIENT_ERRNOS for e in chain
     ):
         return "transient"
-    if has(_TRANSIENT):
+    if has(_TRANSIENT) or statuses & _TRANSIENT_STATUSES:
         return "transient"
     if any(isinstance(e, CorruptCheckpoint | FileNotFoundError | json.JSONDecodeError | EOFError)
            for e in chain) or has(_DAMAGE):  # fmt: skip

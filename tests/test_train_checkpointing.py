@@ -1,5 +1,9 @@
 """Training checkpoints (save on one mesh, restore onto another) and init_from."""
 
+import errno
+import json
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,7 +12,14 @@ from helpers import TINY_MODEL, random_params
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from nbs_jax.checkpoint import load_checkpoint, save_checkpoint
+from nbs_jax.checkpoint import (
+    CorruptCheckpoint,
+    RestoreFailure,
+    library_versions,
+    load_checkpoint,
+    restore_failure_cause,
+    save_checkpoint,
+)
 from nbs_jax.config import load_config
 from nbs_jax.data.pipeline import build_train_iterator
 from nbs_jax.errors import CheckpointError, ConfigError
@@ -414,3 +425,213 @@ def test_reading_a_workdir_uses_the_newest_good_checkpoint_read_only(tmp_path, c
     assert (tmp_path / "checkpoints" / "2").is_dir()  # reading moves nothing
     with pytest.raises(CheckpointError):  # a step named explicitly is not replaced
         load_checkpoint(tmp_path / "checkpoints" / "2")
+
+
+# --------------------------------------------------------------- why a restore failed decides
+
+
+def _restore_raising(monkeypatch, ckpt, error_of):
+    """Makes orbax's restore of `ckpt` raise `error_of(call)` (call 1, 2, ...)
+    while that is not None, then restore for real; returns the steps asked for."""
+    calls = []
+    original = ckpt.manager.restore
+
+    def restore(step, *args, **kwargs):
+        calls.append(step)
+        error = error_of(len(calls))
+        if error is not None:
+            raise error
+        return original(step, *args, **kwargs)
+
+    monkeypatch.setattr(ckpt.manager, "restore", restore)
+    return calls
+
+
+def _stops_moving_nothing(tmp_path, monkeypatch, error_of, cause):
+    """restore_newest over steps 6 and 8 while orbax's restore raises
+    `error_of(call)`: a one-line RestoreFailure of `cause` naming checkpoint
+    8, with nothing moved. Returns (message, steps orbax was asked for)."""
+    config, state, ckpt = _saved_steps(tmp_path, [6, 8])
+    before = sorted(os.listdir(ckpt.root))
+    calls = _restore_raising(monkeypatch, ckpt, error_of)
+    with pytest.raises(RestoreFailure) as failure:
+        ckpt.restore_newest(_abstract(state), _shardings(state), build_train_iterator(config))
+    message = str(failure.value)
+    assert failure.value.cause == cause, message
+    assert "\n" not in message
+    assert f"checkpoint {ckpt.root / '8'} was not restored, and nothing was moved" in message
+    assert sorted(os.listdir(ckpt.root)) == before == ["6", "8"]
+    assert ckpt.moved_aside() == []
+    ckpt.close()
+    return message, calls
+
+
+@pytest.mark.parametrize(
+    "error",
+    [
+        MemoryError,
+        lambda: RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 1.2GiB"),
+    ],
+    ids=["MemoryError", "xla-resource-exhausted"],
+)
+def test_out_of_memory_stops_and_moves_nothing(tmp_path, monkeypatch, error):
+    message, calls = _stops_moving_nothing(tmp_path, monkeypatch, lambda n: error(), "memory")
+    assert "out of memory while restoring" in message
+    assert calls == [8]  # neither retried nor replaced by the older step
+
+
+@pytest.mark.parametrize(
+    "error",
+    [
+        lambda: PermissionError(13, "Permission denied", "/w/checkpoints/8/params/_sharding"),
+        lambda: OSError(
+            "403 Forbidden: GET https://storage.googleapis.com/b/o/ckpt%2F8: "
+            "x@p.iam.gserviceaccount.com does not have storage.objects.get access"
+        ),
+    ],
+    ids=["PermissionError", "gcs-403"],
+)
+def test_no_permission_stops_and_moves_nothing(tmp_path, monkeypatch, error):
+    message, calls = _stops_moving_nothing(tmp_path, monkeypatch, lambda n: error(), "permission")
+    assert "permission denied; check the credentials" in message
+    assert calls == [8]
+
+
+def test_a_transient_error_is_retried_then_restores(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr("nbs_jax.train.checkpointer.RESTORE_RETRY_DELAYS_S", (0.01, 0.01, 0.01))
+    config, state, ckpt = _saved_steps(tmp_path, [6, 8])
+    unavailable = ValueError("UNAVAILABLE: HTTP response code: 503 with body: Service Unavailable")
+    calls = _restore_raising(monkeypatch, ckpt, lambda n: unavailable if n <= 2 else None)
+    step, restored, meta = ckpt.restore_newest(
+        _abstract(state), _shardings(state), build_train_iterator(config)
+    )
+    assert step == 8 and meta["step"] == 8 and int(restored.step) == 8
+    assert calls == [8, 8, 8]
+    err = capsys.readouterr().err
+    assert "retrying in 0.01 s (try 2 of 4)" in err and "(try 3 of 4)" in err
+    assert "(try 4 of 4)" not in err
+    assert sorted(os.listdir(ckpt.root)) == ["6", "8"]
+    ckpt.close()
+
+
+@pytest.mark.parametrize(
+    "error",
+    [
+        lambda: ConnectionError("Connection reset by peer"),
+        lambda: OSError(errno.EIO, "Input/output error"),
+    ],
+    ids=["ConnectionError", "EIO"],
+)
+def test_a_transient_error_that_retries_do_not_clear_stops(tmp_path, monkeypatch, capsys, error):
+    delays = (0.01, 0.01, 0.01)
+    monkeypatch.setattr("nbs_jax.train.checkpointer.RESTORE_RETRY_DELAYS_S", delays)
+    message, calls = _stops_moving_nothing(tmp_path, monkeypatch, lambda n: error(), "transient")
+    assert calls == [8] * (len(delays) + 1)
+    assert "the storage did not answer after retries" in message
+    assert capsys.readouterr().err.count("retrying in") == len(delays)
+
+
+def _other_versions(ckpt, step, **versions):
+    """Rewrites the library versions recorded in `step`'s meta item."""
+    path = ckpt.root / str(step) / "meta" / "metadata"
+    meta = json.loads(path.read_text())
+    meta["versions"] = {**meta["versions"], **versions}
+    path.write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("damage", ["injected", "truncated"])
+def test_damage_under_other_library_versions_stops_and_moves_nothing(tmp_path, monkeypatch, damage):
+    config, state, ckpt = _saved_steps(tmp_path, [6, 8])
+    _other_versions(ckpt, 8, **{"orbax-checkpoint": "0.0.1"})
+    if damage == "injected":  # what would otherwise be moved aside as damage
+        _restore_raising(
+            monkeypatch, ckpt, lambda n: ValueError("DATA_LOSS: Error reading params/manifest")
+        )
+    else:  # files that this orbax cannot parse
+        (ckpt.root / "8" / "params" / "_sharding").write_text('{"trunc')
+    with pytest.raises(RestoreFailure) as failure:
+        ckpt.restore_newest(_abstract(state), _shardings(state), build_train_iterator(config))
+    message = str(failure.value)
+    here = library_versions()["orbax-checkpoint"]
+    assert failure.value.cause == "version" and "\n" not in message
+    assert f"checkpoint {ckpt.root / '8'} was not restored, and nothing was moved" in message
+    assert f"orbax-checkpoint 0.0.1 (saved) vs {here} (here)" in message
+    assert sorted(os.listdir(ckpt.root)) == ["6", "8"]
+    ckpt.close()
+
+
+def test_an_unknown_error_stops_and_moves_nothing(tmp_path, monkeypatch):
+    message, calls = _stops_moving_nothing(
+        tmp_path, monkeypatch, lambda n: RuntimeError("something odd"), "unknown"
+    )
+    assert "RuntimeError: something odd" in message and calls == [8]
+
+
+def _raised_from(error, cause):
+    error.__cause__ = cause
+    return error
+
+
+class _HttpError(Exception):
+    """gcsfs.retry.HttpError's text: the message, then ", <code>"."""
+
+
+@pytest.mark.parametrize(
+    ("error", "cause"),
+    [
+        # Damage: the files are missing, truncated or do not parse.
+        (FileNotFoundError(2, "No such file or directory", "/w/checkpoints/8/meta"), "corrupt"),
+        (json.JSONDecodeError("Expecting value", '{"trunc', 7), "corrupt"),
+        (ValueError('DATA_LOSS: Error reading "params/d/4f2a": Unexpected end of data'), "corrupt"),
+        (ValueError("Found incomplete checkpoint at /w/checkpoints/8"), "corrupt"),
+        (EOFError("Ran out of input"), "corrupt"),
+        (CorruptCheckpoint("the meta item of /w/checkpoints/8 does not read"), "corrupt"),
+        # Step numbers and paths are not HTTP statuses or causes.
+        (CorruptCheckpoint("the meta item of /w/checkpoints/500 does not read"), "corrupt"),
+        (CorruptCheckpoint("the meta item of /w/checkpoints/403 does not read"), "corrupt"),
+        (FileNotFoundError(2, "No such file or directory", "/runs/timeout-sweep/8/x"), "corrupt"),
+        (ValueError("DATA_LOSS: expected 500 bytes, got 12"), "corrupt"),
+        # Memory.
+        (MemoryError(), "memory"),
+        (RuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 1.2G"), "memory"),
+        (_raised_from(ValueError("restore failed"), MemoryError()), "memory"),
+        # Permission.
+        (PermissionError(13, "Permission denied", "/w/checkpoints/8"), "permission"),
+        (OSError("403 Forbidden: x does not have storage.objects.get access"), "permission"),
+        (OSError("Forbidden: https://storage.googleapis.com/b/o/x\nno access"), "permission"),
+        (ValueError('PERMISSION_DENIED: Error reading "x": HTTP response code: 403'), "permission"),
+        (_HttpError("Invalid Credentials, 401"), "permission"),
+        (_raised_from(CorruptCheckpoint("cannot read x"), PermissionError(13, "no")), "permission"),
+        # Transient (retried).
+        (ConnectionError("Connection reset by peer"), "transient"),
+        (TimeoutError("timed out"), "transient"),
+        (OSError(errno.EIO, "Input/output error"), "transient"),
+        (ValueError("UNAVAILABLE: HTTP response code: 503 with body: unavailable"), "transient"),
+        (ValueError("DEADLINE_EXCEEDED: reading x"), "transient"),
+        (_HttpError("We encountered an internal error, 500"), "transient"),
+        (OSError("An error occurred (503) when calling the GetObject operation"), "transient"),
+        # Anything else is not called damage: nothing is moved for it.
+        (RuntimeError("something odd"), "unknown"),
+        (KeyError("params"), "unknown"),
+    ],  # fmt: skip
+)
+def test_restore_failure_cause(error, cause):
+    assert restore_failure_cause(error) == cause
+
+
+def test_start_over_starts_again_once_every_checkpoint_is_moved_aside(tmp_path, capsys):
+    config, state, ckpt = _saved_steps(tmp_path, [6, 8])
+    for step in (6, 8):
+        (ckpt.root / str(step) / "params" / "_sharding").write_text('{"trunc')
+    data = build_train_iterator(config)
+    assert ckpt.restore_newest(_abstract(state), _shardings(state), data, start_over=True) is None
+    aside = ckpt.moved_aside()
+    assert [n.split(".")[0] for n in aside] == ["6", "8"] and len(os.listdir(ckpt.root)) == 2
+    assert "starting again from step 0" in capsys.readouterr().err
+    # Without the flag, a later run stops and names them.
+    with pytest.raises(CheckpointError, match="only ones moved aside as corrupt") as failure:
+        ckpt.restore_newest(_abstract(state), _shardings(state), data)
+    assert all(name in str(failure.value) for name in aside) and "--start-over" in str(
+        failure.value
+    )
+    ckpt.close()

@@ -220,3 +220,68 @@ def test_loss_falls_on_synthetic_data(tmp_path):
     for key, ratio in (("loss", 0.9), ("l1", 0.7)):
         late = float(np.mean([r[key] for r in last]))
         assert late < ratio * first[key], (key, first[key], late)
+
+
+# Four steps of 2 pairs, saved at steps 2 and 4.
+SHORT = [
+    "train.batch_size=2",
+    "train.steps=4",
+    "optim.warmup_steps=1",
+    "optim.total_steps=4",
+    "checkpoint.every=2",
+    "checkpoint.keep=3",
+]
+
+
+def _names(workdir):
+    return sorted(os.listdir(Path(workdir) / "checkpoints"))
+
+
+def _records(workdir):
+    return read_jsonl(Path(workdir) / "metrics.jsonl")
+
+
+@pytest.mark.slow
+def test_a_workdir_whose_checkpoints_were_moved_aside_never_starts_from_step_0_by_itself(
+    tmp_path,
+):
+    proc = _run(tmp_path, *SHORT)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert _names(tmp_path) == ["2", "4"]
+    for step in (2, 4):  # every checkpoint truncated
+        (tmp_path / "checkpoints" / str(step) / "params" / "_sharding").write_text('{"trunc')
+    trained = len(_records(tmp_path))
+
+    # The run that finds them damaged moves them aside, and stops.
+    proc = _run(tmp_path, *SHORT)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("nbs train: error: no checkpoint under"), proc.stderr
+    assert "moved aside (kept)" in last and "--start-over" in last, last
+    aside = _names(tmp_path)
+    assert [n.split(".")[0] for n in aside] == ["2", "4"], aside
+    assert all(".corrupt-" in n for n in aside), aside
+
+    # A later run stops too, naming what it found.
+    proc = _run(tmp_path, *SHORT)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert "only ones moved aside as corrupt" in last and "--start-over" in last, last
+    assert all(name in last for name in aside), last
+    assert _names(tmp_path) == aside  # no new step directory
+    assert len(_records(tmp_path)) == trained  # and not one step trained
+
+    # Starting over takes the flag; what was moved aside stays.
+    proc = subprocess.run(
+        [*_command(tmp_path, *SHORT), "--start-over"],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "starting again from step 0 (--start-over)" in proc.stderr, proc.stderr
+    assert "resumed from" not in proc.stdout
+    records = [r for r in _records(tmp_path)[trained:] if "loss" in r]
+    assert [r["step"] for r in records] == [1, 2, 3, 4]
+    assert _names(tmp_path) == ["2", "4", *aside]

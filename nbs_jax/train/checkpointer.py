@@ -331,7 +331,7 @@ class TrainCheckpointer:
                 f"checkpoint {directory} was not restored, and nothing was moved: {message}",
                 kind,
             )
-        if moved:
+        if moved and not start_over:
             raise CheckpointError(
                 f"no checkpoint under {self.root} restores; moved aside (kept): "
                 + "; ".join(moved)
@@ -343,6 +343,12 @@ class TrainCheckpointer:
                 f"{self.root} holds no checkpoint that restores, only ones moved aside as "
                 f"corrupt ({', '.join(aside)}), so this run would start again from step 0; "
                 "rerun with --start-over to do that (they are kept), or use another --workdir"
+            )
+        if aside:
+            print(
+                f"warning: no checkpoint under {self.root} restores (moved aside, kept: "
+                f"{', '.join(aside)}); starting again from step 0 (--start-over)",
+                file=sys.stderr,
             )
         return None
 
@@ -372,12 +378,11 @@ class TrainCheckpointer:
     def _verdict(directory, error: BaseException) -> tuple[str, str]:
         first = str(error).strip().splitlines()[0] if str(error).strip() else ""
         text = f"{type(error).__name__}: {first}" if first else type(error).__name__
-        chain = [error, error.__cause__ or error.__context__]
-        if isinstance(error, CheckpointError) and not isinstance(error, CorruptCheckpoint):
-            return "mismatch", str(error)
-        if any(isinstance(e, CheckpointError) and not isinstance(e, CorruptCheckpoint)
-               for e in chain[1:] if e is not None):  # fmt: skip
-            return "mismatch", str(chain[1])
+        # Ours (a layout, a shape, a data-order mismatch), raised directly or
+        # re-raised by orbax: the checkpoint reads but does not fit this run.
+        ours = [e for e in (error, error.__cause__) if isinstance(e, CheckpointError)]
+        if ours and not isinstance(ours[0], CorruptCheckpoint):
+            return "mismatch", str(ours[0])
         cause = restore_failure_cause(error)
         if cause in ("corrupt", "unknown"):
             # Damage and an unknown error look alike when other library
