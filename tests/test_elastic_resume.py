@@ -53,8 +53,10 @@ def _run(tmp_path, workdir, processes, steps=STEPS, *extra, site=None, expect=0)
                     "--processes", str(processes), "--devices", str(4 // processes),
                     "--log-dir", str(logs_dir), "--timeout", "900", "--", *command]  # fmt: skip
         proc = subprocess.run(launcher, env=env, capture_output=True, text=True, timeout=1000)
-        logs = proc.stdout + proc.stderr + "\n".join(
-            p.read_text() for p in sorted(logs_dir.glob("proc_*.log"))
+        logs = (
+            proc.stdout
+            + proc.stderr
+            + "\n".join(p.read_text() for p in sorted(logs_dir.glob("proc_*.log")))
         )
     assert proc.returncode == expect, logs[-5000:]
     return logs
