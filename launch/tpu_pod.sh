@@ -7,16 +7,21 @@
 # Every worker runs one process that sees its local TPU chips; `--distributed on`
 # makes `nbs train` call `jax.distributed.initialize()` with no arguments, and JAX
 # finds the coordinator, process count and process id from the TPU metadata.
-# The workdir must be shared by all workers (a GCS bucket or NFS). The repo is
-# expected at ~/nbs_jax on every worker, installed with `pip install -e '.[tpu]'`
+# The workdir must be shared by all workers: a GCS bucket (gs://, written through
+# gcsfs and tensorstore: checkpoints, config.json, metrics.jsonl, TensorBoard
+# events and the lock all go to the bucket) or NFS. The repo is expected at
+# ~/nbs_jax on every worker, installed with `pip install -e '.[tpu,gcs]'`
 # (set NBS_REPO / NBS_PYTHON to change that). For multislice, add
 # `--set mesh.dcn_data=-1` (data parallel across slices, FSDP/TP inside one).
 # Preemption: a SIGTERM on any worker makes all of them checkpoint the same step
-# (JAX's preemption service) and exit; rerunning the command resumes.
+# (JAX's preemption service) and exit; rerunning the command resumes, also on
+# a slice of another shape (the global batch is kept, the data order remapped).
+# Checkpoints moved aside as corrupt never restart a run from step 0 by
+# themselves: add --start-over for that.
 set -euo pipefail
 
 if [[ $# -lt 2 ]]; then
-  sed -n '2,16p' "$0"
+  sed -n '2,20p' "$0"
   exit 2
 fi
 TPU_NAME=$1

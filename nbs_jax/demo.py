@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -31,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from nbs_jax import storage
 from nbs_jax.config import ConfigDict, config_to_dict, load_config, load_config_json
 from nbs_jax.errors import ConfigError
 from nbs_jax.eval.baselines import SGBMParams, fill_background, sgbm_disparity
@@ -197,16 +199,17 @@ def evaluate_rows(
     data: str | None = None,
     set_name: str | None = None,
     progress: bool = True,
+    out: Path | None = None,
 ) -> tuple[dict[str, Any], dict[str, Callable[[Mapping[str, Any]], np.ndarray]]]:
     """The three rows over the held-out set `data` (a source spec; default:
     the `eval` section's). Each row is one `nbs_jax.eval.runner` run, with
-    per-scene records in `<workdir>/eval/[<set_name>/]<row>.jsonl`. Also
-    returns the predictors, for the figures."""
+    per-scene records in `<out>/eval/[<set_name>/]<row>.jsonl` (`out`: the
+    workdir unless given). Also returns the predictors, for the figures."""
     from nbs_jax.eval.runner import evaluate
     from nbs_jax.inference import Predictor
 
     source, synthetic = eval_source(config, data)
-    records = workdir / "eval" / (set_name or "")
+    records = (out or workdir) / "eval" / (set_name or "")
     data = data or eval_spec(config)
     predictor = Predictor.from_checkpoint(workdir, batch_size=1)
     constant = mean_training_disparity(config)
@@ -258,7 +261,9 @@ def evaluate_rows(
     return rows, predictors
 
 
-def probe(config: ConfigDict, workdir: Path, *, progress: bool = True) -> dict[str, Any]:
+def probe(
+    config: ConfigDict, workdir: Path, *, progress: bool = True, out: Path | None = None
+) -> dict[str, Any]:
     """Beyond the held-out set, for a finished run (`nbs_jax.eval.probes`):
 
     - "hard": the three rows on the harder held-out set (`probe_sets`);
@@ -274,7 +279,12 @@ def probe(config: ConfigDict, workdir: Path, *, progress: bool = True) -> dict[s
 
     sets = probe_sets(config)
     hard, _ = evaluate_rows(
-        config, workdir, data=f"synthetic:{sets['hard']}", set_name="hard", progress=progress
+        config,
+        workdir,
+        data=f"synthetic:{sets['hard']}",
+        set_name="hard",
+        progress=progress,
+        out=out,
     )
     constant = mean_training_disparity(config)
     patch = int(config.model.patch_size)
@@ -399,9 +409,18 @@ def run(
     The workdir is locked for the whole run (nbs_jax.train.workdir_lock)."""
     from nbs_jax.train.workdir_lock import workdir_lock
 
-    workdir = Path(workdir).expanduser().resolve()
+    workdir = storage.run_path(workdir)
     with workdir_lock(workdir):
-        return _run(workdir, minutes, config_path, overrides, progress, echo)
+        if not storage.is_remote(workdir):
+            return _run(workdir, workdir, minutes, config_path, overrides, progress, echo)
+        # Training writes to the store itself; the reports are written here
+        # first (OpenCV, matplotlib and the eval records write local files).
+        with tempfile.TemporaryDirectory(prefix="nbs-demo-") as staging:
+            result = _run(workdir, Path(staging), minutes, config_path, overrides, progress, echo)
+            storage.upload_tree(Path(staging), workdir)
+        return dataclasses.replace(
+            result, files=[workdir / str(Path(f).relative_to(staging)) for f in result.files]
+        )
 
 
 def expected_minutes_line(seconds_per_step: float, steps: int, minutes: float) -> str:
@@ -417,6 +436,7 @@ def expected_minutes_line(seconds_per_step: float, steps: int, minutes: float) -
 
 def _run(
     workdir: Path,
+    out: Path,
     minutes: float | None,
     config_path: str,
     overrides: Sequence[str],
@@ -448,7 +468,7 @@ def _run(
     train_time = time.perf_counter() - started
 
     echo(f"nbs demo: evaluating on {config.eval.samples} held-out pairs ({eval_spec(config)})")
-    rows, predictors = evaluate_rows(config, workdir, progress=progress)
+    rows, predictors = evaluate_rows(config, workdir, progress=progress, out=out)
     records = _train_records(workdir)
     speeds = [r["samples_per_s"] for r in records if "samples_per_s" in r]
     summary = {
@@ -468,18 +488,18 @@ def _run(
         },
     }
     echo("nbs demo: probing the harder set, other resolutions and the confidence")
-    blocks = probe(config, workdir, progress=progress)
+    blocks = probe(config, workdir, progress=progress, out=out)
     summary["hard"] = {"data": f"synthetic:{probe_sets(config)['hard']}"}
     results = {**rows, **blocks, "run": summary}
-    path = workdir / "results.json"
+    path = out / "results.json"
     path.write_text(json.dumps(results, indent=2))
     table = format_table(
         {name: rows[name] for name in ROWS},
         title=f"{config.eval.samples} held-out pairs, {steps} training steps; "
         "EPE in px, bad@X in % of pixels",
     )
-    figures = write_pair_figures(eval_source(config)[0], predictors, workdir)
-    curve = write_loss_curve(workdir, rows, workdir / "loss_curve.png")
+    figures = write_pair_figures(eval_source(config)[0], predictors, out)
+    curve = write_loss_curve(workdir, rows, out / "loss_curve.png")
     density = rows["sgbm"]["density"]
     echo(table)
     echo(

@@ -125,6 +125,20 @@ def directory_bytes(path: RunPath) -> int:
     return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
 
 
+def upload_tree(local: Path, dest: RunPath) -> list[RunPath]:
+    """Copies every file under the local folder `local` to `dest` (a local path
+    or a store prefix), keeping relative paths; returns the destinations."""
+    written = []
+    for path in sorted(Path(local).rglob("*")):
+        if path.is_file():
+            target = dest / str(path.relative_to(local))
+            if not is_remote(target):
+                Path(target).parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(path.read_bytes())
+            written.append(target)
+    return written
+
+
 class StoreError(NbsError):
     """A read or write of the object store failed."""
 

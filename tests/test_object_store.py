@@ -134,3 +134,29 @@ def test_a_gs_workdir_trains_survives_kill_9_and_serves_eval_predict_export(
     assert main(["export", "--checkpoint", workdir, "-o", str(tmp_path / "model.jax")]) == 0
     assert (tmp_path / "model.jax").stat().st_size > 0
     assert not list(tmp_path.glob("gs:*"))
+
+
+@pytest.mark.slow
+def test_nbs_demo_runs_in_a_gs_workdir(gcs_bucket, tmp_path, monkeypatch):
+    from nbs_jax import demo
+
+    monkeypatch.chdir(tmp_path)
+    workdir = f"{gcs_bucket}/demo"
+    result = demo.run(
+        workdir,
+        0.05,  # a handful of steps: what is tested is where things land
+        overrides=["eval.samples=4", "demo.probe_pairs=2", "demo.resolution_scales=(1.0,)"],
+        progress=False,
+        echo=lambda _: None,
+    )
+    assert result.finished
+    fs = fsspec.filesystem("gs")
+    names = {o.split("/demo/", 1)[1] for o in fs.find(workdir)}
+    assert {"results.json", "loss_curve.png", "config.json", "metrics.jsonl"} <= names
+    assert any(n.startswith("eval/") for n in names) and any(
+        n.startswith("checkpoints/") for n in names
+    )
+    assert all(str(f).startswith(workdir) for f in result.files)
+    results = json.loads(storage.run_path(f"{workdir}/results.json").read_text())
+    assert np.isfinite(results["model"]["all"]["epe"])
+    assert not list(tmp_path.glob("gs:*"))

@@ -205,10 +205,7 @@ class _Profile:
         jax.profiler.stop_trace()
         target = self.workdir / "profile"
         if self._local is not None:
-            for path in Path(self._local).rglob("*"):
-                if path.is_file():
-                    dest = target / str(path.relative_to(self._local))
-                    dest.write_bytes(path.read_bytes())
+            storage.upload_tree(Path(self._local), target)
             shutil.rmtree(self._local, ignore_errors=True)
         self.echo(f"profile of steps {self.steps[0]}-{self.steps[1]}: {target}")
 
