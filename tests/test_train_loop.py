@@ -238,7 +238,9 @@ def _names(workdir):
 
 
 def _records(workdir):
-    return read_jsonl(Path(workdir) / "metrics.jsonl")
+    """Every line of metrics.jsonl (read_jsonl keeps the last of each step)."""
+    text = (Path(workdir) / "metrics.jsonl").read_text()
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
 
 
 @pytest.mark.slow
@@ -284,4 +286,4 @@ def test_a_workdir_whose_checkpoints_were_moved_aside_never_starts_from_step_0_b
     assert "resumed from" not in proc.stdout
     records = [r for r in _records(tmp_path)[trained:] if "loss" in r]
     assert [r["step"] for r in records] == [1, 2, 3, 4]
-    assert _names(tmp_path) == ["2", "4", *aside]
+    assert _names(tmp_path) == sorted(["2", "4", *aside])  # the moved-aside ones kept

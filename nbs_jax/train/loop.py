@@ -184,30 +184,36 @@ class _SampleLog:
 
 class _Profile:
     """A jax.profiler trace from before step `start` to after step `stop`,
-    written to `<workdir>/profile` (through a local folder on an object store)."""
+    written to `<workdir>/profile` (through a local folder on an object store).
+    `before` and `after` return the seconds they spent starting or stopping
+    and writing the trace: badput (other), not step time."""
 
     def __init__(self, workdir, steps: tuple[int, int] | None, echo: Callable[[str], None]):
         self.workdir, self.steps, self.echo = workdir, steps, echo
         self._local: str | None = None
 
-    def before(self, step: int) -> None:
+    def before(self, step: int) -> float:
         if self.steps is None or step != self.steps[0]:
-            return
+            return 0.0
+        started = time.perf_counter()
         remote = storage.is_remote(self.workdir)
         self._local = tempfile.mkdtemp(prefix="nbs-profile-") if remote else None
         target = self._local or str(self.workdir / "profile")
         jax.profiler.start_trace(target)
+        return time.perf_counter() - started
 
-    def after(self, step: int, handle: Any) -> None:
+    def after(self, step: int, handle: Any) -> float:
         if self.steps is None or step != self.steps[1]:
-            return
-        jax.block_until_ready(handle)
+            return 0.0
+        jax.block_until_ready(handle)  # the step itself is step time
+        started = time.perf_counter()
         jax.profiler.stop_trace()
         target = self.workdir / "profile"
         if self._local is not None:
             storage.upload_tree(Path(self._local), target)
             shutil.rmtree(self._local, ignore_errors=True)
         self.echo(f"profile of steps {self.steps[0]}-{self.steps[1]}: {target}")
+        return time.perf_counter() - started
 
 
 def _train(
@@ -327,7 +333,9 @@ def _train(
             local = next(data)
             data_wait = time.perf_counter() - t0
             goodput.add("data", data_wait)
-            profile.before(step + 1)
+            profiling = profile.before(step + 1)
+            if profiling and stragglers is not None:
+                stragglers.reset()  # the interval that holds it is no step's
             state, metrics = train_step(state, to_global_batch(local, mesh, batch_sharding))
             step += 1
             samples.write(step, data.last_ids)
@@ -340,11 +348,14 @@ def _train(
                     f"{seconds / median:.1f} x the median step ({median:.3f} s)"
                 )
                 writer.write(slow_step, {"straggler_step_s": seconds, "median_step_s": median})
-            profile.after(step, metrics)
+            stopped = profile.after(step, metrics)
+            if stopped and stragglers is not None:
+                stragglers.reset()
+            profiling += stopped  # badput (other): left out of the step's time
             if throughput.start is None:  # the first step compiles: time from its end
                 jax.block_until_ready(metrics)
                 compiled = time.perf_counter() - t0
-                goodput.add("compile", compiled - data_wait)
+                goodput.add("compile", compiled - data_wait - profiling)
                 writer.print(f"first step (compilation included): {compiled:.1f} s")
                 throughput.begin()
                 if stragglers is not None:
@@ -352,7 +363,8 @@ def _train(
                 probe = (step, time.perf_counter())
             else:
                 throughput.step_done(data_wait)
-                goodput.step(step, time.perf_counter() - t0 - data_wait)
+                throughput.excluded += profiling
+                goodput.step(step, time.perf_counter() - t0 - data_wait - profiling)
             if on_step_time is not None and step == probe[0] + PROBE_STEPS:
                 jax.block_until_ready(metrics)
                 on_step_time((time.perf_counter() - probe[1]) / PROBE_STEPS)

@@ -17,6 +17,7 @@ import math
 import sys
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
@@ -148,12 +149,19 @@ class MetricWriter:
         self._bar = self._tb = self._jsonl = None
 
 
+def _record_kind(record: Mapping[str, Any]) -> int:
+    """A step's training record (0), its eval (1), or its straggler report (2)."""
+    if any(k.startswith("eval/") for k in record):
+        return 1
+    return 2 if "straggler_step_s" in record else 0
+
+
 def read_jsonl(path: str | Path) -> list[dict]:
-    """Records of a metrics.jsonl; for steps logged twice (a resumed run), the last."""
-    by_key: dict[tuple[int, bool], dict] = {}
+    """Records of a metrics.jsonl; for steps logged twice (a resumed run), the
+    last of each kind (training, eval, straggler), in that order per step."""
+    by_key: dict[tuple[int, int], dict] = {}
     for line in storage.run_path(path).read_text().splitlines():
         if line.strip():
             record = json.loads(line)
-            is_eval = any(k.startswith("eval/") for k in record)
-            by_key[(record["step"], is_eval)] = record
+            by_key[(record["step"], _record_kind(record))] = record
     return [by_key[k] for k in sorted(by_key)]
