@@ -119,7 +119,7 @@ def holder_still_runs(holder: dict[str, Any]) -> bool:
     pid = holder.get("pid")
     if holder.get("host") != socket.gethostname() or not isinstance(pid, int):
         return False
-    if pid == os.getpid() or not _alive(pid):
+    if not _alive(pid):
         return False
     recorded = holder.get("pid_start")
     return recorded is None or recorded == _pid_start(pid)
