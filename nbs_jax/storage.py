@@ -30,7 +30,7 @@ from typing import Any
 
 from nbs_jax.errors import NbsError
 
-REMOTE_SCHEMES = ("gs://", "s3://")
+REMOTE_SCHEMES = ("gs://", "s3://")  # s3: wired, but refused while orbax cannot write it
 
 RunPath = Any  # pathlib.Path | etils.epath.Path: the same pathlib subset
 
@@ -70,9 +70,34 @@ def configure_object_store(environ: dict[str, str] | None = None) -> dict[str, s
     return done
 
 
+class StoreError(NbsError):
+    """A read or write of the object store failed."""
+
+
+def _orbax_supports(url: str) -> bool:
+    """Whether orbax can address OCDBT array files under `url` (it builds the
+    tensorstore spec itself, and its path normalisation may lose the `//`)."""
+    from orbax.checkpoint._src.serialization import tensorstore_utils
+
+    try:
+        tensorstore_utils.build_kvstore_tspec(url, use_ocdbt=True)
+    except ValueError:
+        return False
+    return True
+
+
 def run_path(path: str | os.PathLike) -> RunPath:
-    """A workdir or checkpoint path: resolved locally, or an object-store path."""
+    """A workdir or checkpoint path: resolved locally, or an object-store path.
+    A store that this orbax-checkpoint cannot write arrays to is refused."""
     text = os.fspath(path)
+    if is_remote(text) and not _orbax_supports(text.rstrip("/") + "/x"):
+        from importlib.metadata import version
+
+        raise StoreError(
+            f"{text}: orbax-checkpoint {version('orbax-checkpoint')} cannot address array files "
+            f"on {text.split('://')[0]}:// (its tensorstore spec keeps only gs:// paths); use "
+            "gs:// or a file system that every host mounts"
+        )
     if is_remote(text):
         configure_object_store()
         from etils import epath
@@ -137,10 +162,6 @@ def upload_tree(local: Path, dest: RunPath) -> list[RunPath]:
             target.write_bytes(path.read_bytes())
             written.append(target)
     return written
-
-
-class StoreError(NbsError):
-    """A read or write of the object store failed."""
 
 
 class ObjectLog(io.RawIOBase):
