@@ -114,6 +114,27 @@ def modified_time(path: RunPath) -> float:
     return _fsspec(path).modified(str(path)).timestamp()
 
 
+def create_exclusive(path: RunPath, data: bytes) -> bool:
+    """Writes `data` to `path` only if nothing is there, atomically where the
+    store can (GCS: an `ifGenerationMatch=0` upload); False if it existed."""
+    if not is_remote(path):
+        try:
+            with open(path, "xb") as f:
+                f.write(data)
+        except FileExistsError:
+            return False
+        return True
+    try:
+        _fsspec(path).pipe_file(str(path), data, mode="create")
+    except FileExistsError:
+        return False
+    except TypeError:  # a filesystem without exclusive creation: check, then write
+        if path.exists():
+            return False
+        path.write_bytes(data)
+    return True
+
+
 def rmtree(path: RunPath) -> None:
     if is_remote(path):
         path.rmtree()

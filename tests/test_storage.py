@@ -50,3 +50,10 @@ def test_an_object_log_rewrites_the_object_and_continues_it(gcs_bucket):
     assert storage.upload_tree(Path(__file__).parent / "data" / "old_checkpoint", storage.run_path(
         f"{gcs_bucket}/copy"))  # fmt: skip
     assert storage.run_path(f"{gcs_bucket}/copy/config.json").exists()
+
+
+def test_exclusive_creation_lets_one_writer_win(gcs_bucket, tmp_path):
+    for path in (storage.run_path(f"{gcs_bucket}/lock"), tmp_path / "lock"):
+        assert storage.create_exclusive(path, b"first")
+        assert not storage.create_exclusive(path, b"second")
+        assert path.read_text() == "first"

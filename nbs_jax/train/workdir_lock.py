@@ -215,10 +215,16 @@ def _remote_lock(workdir: str, command: str | None) -> Iterator[WorkdirLock]:
                 f"warning: taking over the stale lock of {describe(holder)} ({why})",
                 file=sys.stderr,
             )
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
     me = _holder(command)
     text = json.dumps(me)
-    path.write_text(text)
-    time.sleep(SETTLE_S)  # two runs that wrote at once: the store kept one of them
+    if not storage.create_exclusive(path, text.encode()):
+        raise WorkdirBusy(
+            f"workdir {workdir} was taken by another run at the same moment "
+            f"({describe(_read(path.read_text()))}); wait for it, or use another --workdir"
+        )
+    time.sleep(SETTLE_S)  # two runs that took over one stale lock: the later one wins
     other = _read(path.read_text())
     if other.get("token") != me["token"]:
         raise WorkdirBusy(
