@@ -99,8 +99,10 @@ def test_a_gs_workdir_trains_survives_kill_9_and_serves_eval_predict_export(
 
     # The rerun takes over the dead run's lock at once (same host, process gone)
     # and continues exactly: every loss equals the uninterrupted run's.
-    proc = subprocess.run(train_command(workdir, OVERRIDES), env=_env(), capture_output=True,
-                          text=True, timeout=600)  # fmt: skip
+    # The resumed run also writes a profile and its sample ids to the bucket.
+    extra = ["train.profile='5:6'", "train.log_sample_ids=true"]
+    proc = subprocess.run(train_command(workdir, [*OVERRIDES, *extra]), env=_env(),
+                          capture_output=True, text=True, timeout=600)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "its process is gone" in proc.stderr
     assert f"resumed from {workdir}/checkpoints/" in proc.stdout
@@ -112,6 +114,10 @@ def test_a_gs_workdir_trains_survives_kill_9_and_serves_eval_predict_export(
     assert not fs.exists(f"{workdir}/nbs.lock.json")  # a clean exit releases it
     steps = sorted(int(p.rsplit("/", 1)[1]) for p in fs.ls(f"{workdir}/checkpoints"))
     assert steps[-1] == STEPS
+    names = [o.split("/run/", 1)[1] for o in fs.find(workdir)]
+    assert any(n.startswith("profile/") and n.endswith(".xplane.pb") for n in names), names
+    ids = storage.run_path(f"{workdir}/sample_ids/process_0-of-1.jsonl").read_text().splitlines()
+    assert [json.loads(line)["step"] for line in ids][-1] == STEPS
     segments = json.loads(storage.run_path(f"{workdir}/goodput.json").read_text())["segments"]
     assert len(segments) == 2 and segments[-1]["last_step"] == STEPS
 
