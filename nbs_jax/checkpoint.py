@@ -43,7 +43,7 @@ import orbax.checkpoint as ocp
 from etils import epath
 
 from nbs_jax.config import ConfigDict, config_from_dict, config_to_dict
-from nbs_jax.errors import CheckpointError
+from nbs_jax.errors import CheckpointError, first_line
 from nbs_jax.model.scan import layout_of, relayout
 from nbs_jax.storage import RunPath, run_path
 
@@ -145,11 +145,10 @@ def restore_error(what: str, error: BaseException) -> CheckpointError:
     """`what` failed with `error`: a CorruptCheckpoint if the files are damaged,
     else a RestoreFailure that names the cause (see `restore_failure_cause`)."""
     cause = restore_failure_cause(error)
-    detail = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
     if cause == "corrupt":
+        detail = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         return CorruptCheckpoint(f"{what}: {detail}")
-    return RestoreFailure(f"{what}: {RESTORE_CAUSES[cause]} ({type(error).__name__}: {detail})",
-                          cause)  # fmt: skip
+    return RestoreFailure(f"{what}: {RESTORE_CAUSES[cause]} ({first_line(error)})", cause)
 
 
 # Libraries whose file formats a checkpoint depends on (saved in its meta).

@@ -34,3 +34,10 @@ class CheckpointError(NbsError):
 
 class InputError(NbsError):
     """An input image or argument is unusable (wrong size, unreadable, ...)."""
+
+
+def first_line(error: BaseException) -> str:
+    """An exception in one line: "Type: first line of its message" (XLA's and
+    orbax's run to pages), or the type's name for an empty message."""
+    lines = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__

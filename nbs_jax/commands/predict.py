@@ -56,7 +56,7 @@ import numpy as np
 from tqdm import tqdm
 
 from nbs_jax.config import parse_resolution
-from nbs_jax.errors import InputError, NbsError
+from nbs_jax.errors import InputError, NbsError, first_line
 from nbs_jax.inference.pairs import PairFiles, find_calib, find_pairs, find_singles
 from nbs_jax.ops.attention import IMPLEMENTATIONS
 
@@ -307,12 +307,8 @@ class _Read:
 
 
 def _reason(error: Exception) -> str:
-    """One line: an NbsError's message, else the type's name and the first line
-    of its message (an XLA error's runs to pages)."""
-    if isinstance(error, NbsError):
-        return str(error)
-    lines = str(error).strip().splitlines()
-    return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
+    """One line: an NbsError's message, else `errors.first_line`."""
+    return str(error) if isinstance(error, NbsError) else first_line(error)
 
 
 class _Pairs:

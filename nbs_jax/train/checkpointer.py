@@ -84,7 +84,7 @@ from nbs_jax.checkpoint import (
 )
 from nbs_jax.config import ConfigDict, config_to_dict
 from nbs_jax.data.pipeline import restore_args, save_args
-from nbs_jax.errors import CheckpointError, ConfigError, WriteFailure
+from nbs_jax.errors import CheckpointError, ConfigError, WriteFailure, first_line
 from nbs_jax.model.scan import LayoutError, layout_of, relayout
 from nbs_jax.train import distributed
 from nbs_jax.train.state import TrainState, with_shardings
@@ -376,8 +376,7 @@ class TrainCheckpointer:
 
     @staticmethod
     def _verdict(directory, error: BaseException) -> tuple[str, str]:
-        first = str(error).strip().splitlines()[0] if str(error).strip() else ""
-        text = f"{type(error).__name__}: {first}" if first else type(error).__name__
+        text = first_line(error)
         # Ours (a layout, a shape, a data-order mismatch), raised directly or
         # re-raised by orbax: the checkpoint reads but does not fit this run.
         ours = [e for e in (error, error.__cause__) if isinstance(e, CheckpointError)]
