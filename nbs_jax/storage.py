@@ -158,19 +158,6 @@ def _fsspec(path: RunPath):
     return fsspec.filesystem(str(path).split("://", 1)[0])
 
 
-def free_bytes(path: RunPath) -> int | None:
-    """Free space under a local path; None for an object store (no such limit)."""
-    if is_remote(path):
-        return None
-    return shutil.disk_usage(path).free
-
-
-def directory_bytes(path: RunPath) -> int:
-    if is_remote(path):
-        return int(_fsspec(path).du(str(path)))
-    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
-
-
 def upload_tree(local: Path, dest: RunPath) -> list[RunPath]:
     """Copies every file under the local folder `local` to `dest` (a local path
     or a store prefix), keeping relative paths; returns the destinations."""
@@ -255,3 +242,21 @@ def register_tensorboard_stores() -> None:
 
     for scheme in REMOTE_SCHEMES:
         record_writer.register_writer_factory(scheme.split(":")[0], _EventWriterFactory())
+
+
+def open_log(path: RunPath):
+    """An append-only text log at `path`: a line-buffered local file, or an
+    `ObjectLog` on a store. A resumed run continues it."""
+    if is_remote(path):
+        return ObjectLog(path)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    return open(path, "a", buffering=1)  # noqa: SIM115
+
+
+def flush_log(log) -> None:
+    """Writes out what `open_log`'s log holds, now (an ObjectLog's flush is
+    otherwise throttled)."""
+    if isinstance(log, ObjectLog):
+        log.flush(force=True)
+    else:
+        log.flush()

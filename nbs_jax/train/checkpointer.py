@@ -149,6 +149,10 @@ def _quiet_write_failures() -> None:
             target.addFilter(_QUIET)
 
 
+def _directory_bytes(path: Path) -> int:
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+
+
 def _shapes(tree: Any) -> list[tuple[int, ...]]:
     return sorted(tuple(x.shape) for x in jax.tree.leaves(tree) if hasattr(x, "shape"))
 
@@ -217,7 +221,7 @@ class TrainCheckpointer:
         done = self._complete_steps()
         short = None
         if done and not storage.is_remote(self.root):
-            need = storage.directory_bytes(self.root / str(done[-1]))
+            need = _directory_bytes(self.root / str(done[-1]))
             free = shutil.disk_usage(self.root).free
             if need > free:
                 short = (

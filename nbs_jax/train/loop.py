@@ -160,22 +160,15 @@ class _SampleLog:
         if not enabled:
             return
         name = f"process_{jax.process_index()}-of-{jax.process_count()}.jsonl"
-        path = workdir / "sample_ids" / name
-        if storage.is_remote(path):
-            self._file = storage.ObjectLog(path)
-        else:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(path, "a")  # noqa: SIM115
+        self._file = storage.open_log(workdir / "sample_ids" / name)
 
     def write(self, step: int, ids: np.ndarray | None) -> None:
         if self._file is not None and ids is not None:
             self._file.write(json.dumps({"step": step, "ids": np.asarray(ids).tolist()}) + "\n")
 
     def flush(self) -> None:
-        if isinstance(self._file, storage.ObjectLog):
-            self._file.flush(force=True)
-        elif self._file is not None:
-            self._file.flush()
+        if self._file is not None:
+            storage.flush_log(self._file)
 
     def close(self) -> None:
         if self._file is not None:

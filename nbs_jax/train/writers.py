@@ -64,11 +64,7 @@ class MetricWriter:
             return
         workdir = storage.run_path(workdir)
         self.directory = workdir
-        if storage.is_remote(workdir):
-            self._jsonl = storage.ObjectLog(workdir / "metrics.jsonl")
-        else:
-            workdir.mkdir(parents=True, exist_ok=True)
-            self._jsonl = open(workdir / "metrics.jsonl", "a", buffering=1)  # noqa: SIM115
+        self._jsonl = storage.open_log(workdir / "metrics.jsonl")
         if tensorboard:
             from tensorboardX import SummaryWriter  # heavy import; only when used
 
@@ -122,8 +118,7 @@ class MetricWriter:
     def flush(self) -> None:
         """Writes everything so far (on an object store, now rather than later)."""
         if self._jsonl is not None:
-            flush = self._jsonl.flush
-            flush(force=True) if isinstance(self._jsonl, storage.ObjectLog) else flush()
+            storage.flush_log(self._jsonl)
         if self._tb is not None:
             self._tb.flush()
 
