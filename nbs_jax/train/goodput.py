@@ -151,7 +151,8 @@ class StragglerWatch:
 
     A step's time is the interval between the completions of consecutive
     steps, read one step behind (the host waits for step s-1 only after it has
-    dispatched step s), so the device never waits for the host."""
+    dispatched step s), so the device never waits for the host. A `factor` of
+    0 turns it off: nothing is waited for or flagged."""
 
     MIN_STEPS = 5
 
@@ -171,6 +172,8 @@ class StragglerWatch:
         (step, seconds, median) if the step before it was a straggler."""
         import jax
 
+        if self.factor <= 0:
+            return None
         out = None
         if self._previous is not None:
             done_step, done = self._previous

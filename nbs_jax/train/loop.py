@@ -237,7 +237,7 @@ def _train(
     meta: dict[str, Any] = {"mesh": dict(mesh.shape)}
     with goodput.timed("restore"):
         restored = checkpoints.restore_newest(abstract, shardings, data, start_over=start_over)
-    record = goodput_lib.JobRecord(workdir, enabled=primary)
+    job = goodput_lib.JobRecord(workdir, enabled=primary)
     if restored is not None:
         start, state, saved_meta = restored
         notes.append(f"resumed from {checkpoints.root / str(start)}")
@@ -247,7 +247,7 @@ def _train(
                 "process(es), same global batch"
             )
         meta["init_from"] = saved_meta.get("init_from")
-        goodput.add("preemption", record.lost_to_disruption(start))
+        goodput.add("preemption", job.lost_to_disruption(start))
     else:
         start = 0
         source = init_from_lib.load(config, abstract.params, shardings.params)
@@ -283,8 +283,7 @@ def _train(
     log_every = max(int(config.train.log_every), 1)
     samples = _SampleLog(workdir, bool(config.train.log_sample_ids))
     profile = _Profile(workdir, profile_steps, writer.print)
-    factor = float(config.train.straggler_factor)
-    stragglers = goodput_lib.StragglerWatch(factor) if factor > 0 else None
+    stragglers = goodput_lib.StragglerWatch(float(config.train.straggler_factor))
     goodput.add("init", time.perf_counter() - init_started - goodput.badput["restore"])
 
     pending: list[tuple[int, dict[str, jax.Array]]] = []  # device metrics not yet read
@@ -303,8 +302,8 @@ def _train(
 
     def goodput_record() -> dict[str, float]:
         segment = goodput.figures()
-        job = record.update(goodput)
-        return {**goodput_lib.metrics(segment, ""), **goodput_lib.metrics(job, "job/")}
+        totals = job.update(goodput)
+        return {**goodput_lib.metrics(segment, ""), **goodput_lib.metrics(totals, "job/")}
 
     def save(step: int) -> None:
         drain()  # never save a state that follows a non-finite step
@@ -327,14 +326,14 @@ def _train(
             data_wait = time.perf_counter() - t0
             goodput.add("data", data_wait)
             profiling = profile.before(step + 1)
-            if profiling and stragglers is not None:
+            if profiling:
                 stragglers.reset()  # the interval that holds it is no step's
             state, metrics = train_step(state, to_global_batch(local, mesh, batch_sharding))
             step += 1
             samples.write(step, data.last_ids)
             pending.append((step, metrics))
             writer.advance()
-            if stragglers is not None and (slow := stragglers.dispatched(step, metrics)):
+            if slow := stragglers.dispatched(step, metrics):
                 slow_step, seconds, median = slow
                 writer.print(
                     f"straggler: step {slow_step} took {seconds:.3f} s, "
@@ -342,7 +341,7 @@ def _train(
                 )
                 writer.write(slow_step, {"straggler_step_s": seconds, "median_step_s": median})
             stopped = profile.after(step, metrics)
-            if stopped and stragglers is not None:
+            if stopped:
                 stragglers.reset()
             profiling += stopped  # badput (other): left out of the step's time
             if throughput.start is None:  # the first step compiles: time from its end
@@ -351,8 +350,7 @@ def _train(
                 goodput.add("compile", compiled - data_wait - profiling)
                 writer.print(f"first step (compilation included): {compiled:.1f} s")
                 throughput.begin()
-                if stragglers is not None:
-                    stragglers.reset()
+                stragglers.reset()
                 probe = (step, time.perf_counter())
             else:
                 throughput.step_done(data_wait)
@@ -365,16 +363,15 @@ def _train(
 
             if step % log_every == 0 or step == total:
                 drain()
-                record_ = _mean_record(history)
+                record = _mean_record(history)
                 history.clear()
                 jax.block_until_ready(state.step)
-                writer.write(step, {**record_, **throughput.record(), **goodput_record()})
+                writer.write(step, {**record, **throughput.record(), **goodput_record()})
 
             if evaluator is not None and (step % config.eval.every == 0 or step == total):
                 with throughput.paused(), goodput.timed("eval"):
                     writer.write(step, evaluator(state.params))
-                if stragglers is not None:
-                    stragglers.reset()
+                stragglers.reset()
 
             if preemption.reached(step):
                 save(step)
@@ -382,8 +379,7 @@ def _train(
                 break
             if step % config.checkpoint.every == 0 or step == total:
                 save(step)
-                if stragglers is not None:
-                    stragglers.reset()
+                stragglers.reset()
         segment = goodput.figures()
-        writer.print(goodput_lib.summary_line(segment, record.update(goodput)))
+        writer.print(goodput_lib.summary_line(segment, job.update(goodput)))
     return state
