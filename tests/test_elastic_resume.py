@@ -9,6 +9,7 @@ each step trains on exactly the samples of an uninterrupted run.
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -83,13 +84,31 @@ def uninterrupted(tmp_path_factory):
     return workdir
 
 
+@pytest.fixture(scope="module")
+def two_processes_to_step_3(tmp_path_factory):
+    """A workdir that 2 processes trained to step 3 (checkpoint 3), trained
+    once for the tests that resume a copy of it."""
+    root = tmp_path_factory.mktemp("two_processes")
+    _run(root, root / "run", 2, steps=3)
+    return root / "run"
+
+
+def _first_half(tmp_path, processes, two_processes_to_step_3):
+    """A workdir trained to step 3 on `processes` processes, for this test alone."""
+    workdir = tmp_path / "run"
+    if processes == 2:
+        shutil.copytree(two_processes_to_step_3, workdir)
+    else:
+        _run(tmp_path, workdir, processes, steps=3)
+    return workdir
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("before, after", [(2, 1), (1, 2)])
 def test_resume_on_another_process_count_continues_the_same_run(
-    tmp_path, uninterrupted, before, after
+    tmp_path, uninterrupted, two_processes_to_step_3, before, after
 ):
-    workdir = tmp_path / "run"
-    _run(tmp_path, workdir, before, steps=3)
+    workdir = _first_half(tmp_path, before, two_processes_to_step_3)
     logs = _run(tmp_path, workdir, after)
     assert f"resumed from {workdir}/checkpoints/3" in logs
     assert f"data order remapped from {before} to {after} process(es)" in logs
@@ -105,9 +124,10 @@ def test_resume_on_another_process_count_continues_the_same_run(
 
 
 @pytest.mark.slow
-def test_a_global_batch_the_new_process_count_cannot_keep_is_refused(tmp_path):
-    workdir = tmp_path / "run"
-    _run(tmp_path, workdir, 2, steps=3)
+def test_a_global_batch_the_new_process_count_cannot_keep_is_refused(
+    tmp_path, two_processes_to_step_3
+):
+    workdir = _first_half(tmp_path, 2, two_processes_to_step_3)
     logs = _run(tmp_path, workdir, 1, STEPS, "train.batch_size=4", expect=2)
     line = [x for x in logs.splitlines() if "error" in x][-1]
     assert "global_batch=8" in line and "global_batch=4" in line
